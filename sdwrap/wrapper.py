@@ -2,11 +2,11 @@
 
 Shape legend: N centrelines, M points per centreline, K modes per centreline, Tf future steps.
 
-`predict_along_centrelines` transforms the scene into every centreline's Frenet frame, runs the
-model there and maps its trajectories back to the scene's Cartesian frame, returning all N * K
-candidates with p(t | C) / N (a uniform prior over the valid centrelines); candidate i comes
-from centreline i // K. Aggregation to K-hat modes (lane-scoring prior, greedy endpoint
-NMS) builds on it.
+`wrap_predict` transforms the scene into every centreline's Frenet frame, runs the model there
+and maps its trajectories back to the scene's Cartesian frame: the N * K `Candidates` with
+p(t | C) and the centreline of each. `sdwrap.aggregate` reduces them to K-hat modes (uniform or
+lane-scoring prior, greedy endpoint NMS, k-means, privileged). `predict_along_centrelines` is
+the "UP-all" shortcut: every candidate, flattened, under a uniform prior.
 """
 
 from __future__ import annotations
@@ -15,20 +15,75 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from sdwrap import frenet
 from sdwrap.scene import Prediction, Scene
 
 
-def _usable_centrelines(xy, point_mask, mask):
+@struct.dataclass
+class Candidates:
+    """The wrapper's raw output for one scene, in the scene's Cartesian frame.
+
+    trajectories (N, K, Tf, 2); probabilities (N, K): p(t | C), summing to 1 over the valid
+    modes of each valid centreline (0 elsewhere); mode_mask (N, K): false for every mode of an
+    invalid centreline; centreline_mask (N,).
+    """
+
+    trajectories: jax.Array
+    probabilities: jax.Array
+    mode_mask: jax.Array
+    centreline_mask: jax.Array
+
+
+def usable_centrelines(xy, point_mask, mask):
     """Padded or degenerate centrelines are replaced by a straight dummy line and masked out, so
     that no NaN is ever formed (NaN would also poison gradients through the masks)."""
-    valid = mask & jax.vmap(frenet.frame_is_valid)(xy, point_mask)
-    m = xy.shape[1]
+    xy, point_mask = jnp.asarray(xy), jnp.asarray(point_mask)
+    valid = jnp.asarray(mask) & jax.vmap(frenet.frame_is_valid)(xy, point_mask)
+    m = xy.shape[-2]
     dummy = jnp.stack([jnp.linspace(-1.0, 1.0, m), jnp.zeros(m)], -1).astype(xy.dtype)
     xy = jnp.where(valid[:, None, None], xy, dummy)
     point_mask = jnp.where(valid[:, None], point_mask, True)
     return xy, point_mask, valid
+
+
+def predict_in_frame(predict: Callable[[Scene], Prediction], scene: Scene, line, line_mask):
+    """`predict` run on `scene` in the Frenet frame of one centreline, trajectories mapped back."""
+    local = frenet.scene_to_frenet(scene, line, line_mask)
+    pred = predict(local)
+    frame = frenet.make_frame(line, line_mask, origin=scene.agent_xy[0, -1])
+    shape = pred.trajectories.shape
+    back, _ = frenet.unproject(frame, pred.trajectories.reshape(-1, 2))
+    return pred.replace(trajectories=back.reshape(shape))
+
+
+def wrap_predict(
+    predict: Callable[[Scene], Prediction],
+    scene: Scene,
+    centrelines_xy,
+    centrelines_point_mask,
+    centrelines_mask,
+) -> Candidates:
+    """All N * K candidates of `predict` run in each centreline's Frenet frame, in Cartesian.
+
+    predict: one scene (in whatever frame it is handed) -> `Prediction` with (K, Tf, 2)
+      trajectories; it never learns which frame that is.
+    scene: one Cartesian TV-frame scene; centrelines_xy (N, M, 2) with (N, M) point masks and
+      an (N,) mask, as `sdwrap.centrelines.find_centrelines` gives them. All N run in one vmap,
+      so the call compiles once per N_max whatever the number of valid centrelines.
+    """
+    xy, point_mask, valid = usable_centrelines(
+        centrelines_xy, centrelines_point_mask, centrelines_mask
+    )
+    preds = jax.vmap(lambda line, m: predict_in_frame(predict, scene, line, m))(xy, point_mask)
+    mode_mask = preds.mode_mask & valid[:, None]
+    return Candidates(
+        trajectories=preds.trajectories,
+        probabilities=jnp.where(mode_mask, preds.probabilities, 0.0),
+        mode_mask=mode_mask,
+        centreline_mask=valid,
+    )
 
 
 def predict_along_centrelines(
@@ -38,34 +93,26 @@ def predict_along_centrelines(
     centrelines_point_mask,
     centrelines_mask,
 ) -> Prediction:
-    """All N * K candidates of `predict` run in each centreline's Frenet frame, in Cartesian.
+    """UP-all: every one of the N * K candidates, p(C) uniform over the valid centrelines.
 
-    predict: one Cartesian-or-Frenet scene -> `Prediction` with (K, Tf, 2) trajectories.
-    scene: one Cartesian TV-frame scene; centrelines_xy (N, M, 2) with (N, M) point masks and
-      an (N,) mask. Returns trajectories (N * K, Tf, 2), probabilities p(t | C) / N_valid
-      (N * K,), and mode_mask (N * K,) false for every mode of an invalid centreline.
+    Returns trajectories (N * K, Tf, 2), probabilities p(t | C) / N_valid (N * K,) and mode_mask
+    (N * K,); candidate i comes from centreline i // K.
     """
-    xy, point_mask, valid = _usable_centrelines(
-        jnp.asarray(centrelines_xy), jnp.asarray(centrelines_point_mask), centrelines_mask
-    )
-    origin = scene.agent_xy[0, -1]
-
-    def one(line, line_mask):
-        local = frenet.scene_to_frenet(scene, line, line_mask)
-        pred = predict(local)
-        frame = frenet.make_frame(line, line_mask, origin=origin)
-        shape = pred.trajectories.shape
-        back, _ = frenet.unproject(frame, pred.trajectories.reshape(-1, 2))
-        return pred.replace(trajectories=back.reshape(shape))
-
-    # Shape: (N, K, Tf, 2)
-    preds = jax.vmap(one)(xy, point_mask)
-    n, k = preds.probabilities.shape
-    count = jnp.maximum(jnp.sum(valid), 1)
-    mode_mask = preds.mode_mask & valid[:, None]
-    probabilities = jnp.where(mode_mask, preds.probabilities / count, 0.0)
+    c = wrap_predict(predict, scene, centrelines_xy, centrelines_point_mask, centrelines_mask)
+    n, k = c.probabilities.shape
+    count = jnp.maximum(jnp.sum(c.centreline_mask), 1)
     return Prediction(
-        trajectories=preds.trajectories.reshape(n * k, *preds.trajectories.shape[2:]),
-        probabilities=probabilities.reshape(n * k),
-        mode_mask=mode_mask.reshape(n * k),
+        trajectories=c.trajectories.reshape(n * k, *c.trajectories.shape[2:]),
+        probabilities=(c.probabilities / count).reshape(n * k),
+        mode_mask=c.mode_mask.reshape(n * k),
     )
+
+
+def frame_of_training_centreline(scene: Scene, centrelines_xy, centrelines_point_mask, index):
+    """The training side: `scene` (ground truth included) in the Frenet frame of centreline
+    `index` (C*, from `sdwrap.centrelines.training_centreline`), so a loss on
+    `future_xy[0]` is a loss in Frenet coordinates."""
+    xy, point_mask, _ = usable_centrelines(
+        centrelines_xy, centrelines_point_mask, jnp.ones(centrelines_xy.shape[0], bool)
+    )
+    return frenet.scene_to_frenet(scene, xy[index], point_mask[index])

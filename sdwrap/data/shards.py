@@ -1032,6 +1032,16 @@ class _PadTo:
         return Record(record.example.replace(mask=np.asarray(False)), "", record.source)
 
 
+def pad_to_multiple(ds, batch_size: int):
+    """A `grain.MapDataset` of `Record`s padded to a multiple of `batch_size` with copies of the
+    last record whose `example.mask` is False (evaluation: every record once, one shape)."""
+    import grain
+
+    length = len(ds)
+    padded = -(-length // batch_size) * batch_size
+    return grain.MapDataset.range(padded).map(_PadTo(ds, length))
+
+
 def scene_dataset(
     directory: str | Path | ShardReader,
     *,
@@ -1104,9 +1114,7 @@ def batches(
     if pad_remainder:
         if num_epochs is None:
             raise ValueError("pad_remainder needs a finite num_epochs")
-        length = len(ds)
-        padded = -(-length // batch_size) * batch_size
-        ds = grain.MapDataset.range(padded).map(_PadTo(ds, length))
+        ds = pad_to_multiple(ds, batch_size)
         drop_remainder = True
     ds = ds.batch(batch_size, drop_remainder=drop_remainder, batch_fn=stack_records)
     options = grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=prefetch_batches)

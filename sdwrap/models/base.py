@@ -1,0 +1,50 @@
+"""The contract every learned predictor meets, so that the wrapper and the training loop drive
+LaneGCN, MultiPath++ and the lane scorer alike.
+
+A model is written for ONE scene (no batch axis) in whatever frame it is handed; batches are a
+`jax.vmap` outside, and so are the N centrelines of the wrapper. That is what keeps a model from
+knowing whether it runs in a Cartesian or a Frenet frame. Layers that need batch statistics
+(BatchNorm) therefore do not fit; models use layer or group normalisation instead.
+
+Frame-independent, host-side inputs (LaneGCN's dilated lane-graph lists) are the model's
+`graph`: computed once per scene from the numpy `Scene` by `Model.graph_fn`, batched by stacking,
+and passed unchanged to every frame of that scene.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+from sdwrap.scene import Prediction, Scene
+
+Params = Any
+Graph = Any
+
+
+def no_graph(scene: Scene) -> None:
+    """For models that read nothing but the `Scene`."""
+    del scene
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """A predictor as pure functions over one scene.
+
+    init(rng, scene, graph) -> params: a pytree (Orbax saves it as it is).
+    apply(params, scene, graph) -> Prediction with (K, Tf, 2) trajectories in the scene's frame.
+    loss(params, scene, graph, rng) -> (scalar loss, dict of scalar diagnostics), against the
+      TV's ground truth `scene.future_xy[0]` in the scene's frame; `rng` drives dropout or any
+      other training-time randomness.
+    graph_fn(scene with numpy arrays) -> graph pytree of numpy arrays (fixed shapes per config).
+    """
+
+    name: str
+    init: Callable[[jax.Array, Scene, Graph], Params]
+    apply: Callable[[Params, Scene, Graph], Prediction]
+    loss: Callable[[Params, Scene, Graph, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
+    graph_fn: Callable[[Scene], Graph] = no_graph

@@ -1,0 +1,148 @@
+"""Training data: preprocessed scene shards, cached per dataset and config, and the batches a
+run reads from them in an order fixed by (seed, epoch), so a resumed run reads what an
+uninterrupted one would have.
+
+Shape legend: B batch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import struct
+
+from sdwrap.centrelines import CentrelineConfig
+from sdwrap.data import shards, sources
+from sdwrap.data.shards import Example, ShardReader
+from sdwrap.models.base import no_graph
+from sdwrap.scene import SceneConfig
+
+
+@struct.dataclass
+class ModelBatch:
+    """What a jitted step receives: B examples and their host-side model graphs (or None)."""
+
+    example: Example
+    graph: Any
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("SDWRAP_CACHE", Path.home() / ".cache" / "sdwrap"))
+
+
+def parse_data(data: str) -> tuple[str, str]:
+    """'SOURCE:PATH' -> (source, path); a ValueError naming the known sources otherwise."""
+    source, _, path = data.partition(":")
+    if source not in sources.source_names():
+        raise ValueError(
+            f"data {data!r}: unknown source {source!r}; "
+            f"available: {', '.join(sources.source_names())}"
+        )
+    return source, path
+
+
+def prepared_shards(
+    data: str,
+    split: str = "train",
+    *,
+    scene_config: SceneConfig = SceneConfig(),
+    centreline_config: CentrelineConfig = CentrelineConfig(),
+    max_scenarios: int = 0,
+    workers: int = 2,
+    progress: bool = True,
+) -> Path:
+    """The shard directory of `data` ('SOURCE:PATH'), preprocessed on first use and cached.
+
+    `split` selects the SUMO split (other sources are read whole). The cache key covers the
+    source, path, split, `max_scenarios` and the shard config hash, so a changed setting gives a
+    new directory. A directory without a manifest (an interrupted run) is rebuilt.
+    """
+    source, path = parse_data(data)
+    options = {"split": split} if source == "sumo" else {}
+    config_hash = shards.config_hash(scene_config, centreline_config, shards.MixConfig())
+    key = json.dumps(
+        [source, str(Path(path).resolve()) if path else "", options, max_scenarios, config_hash]
+    )
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    tag = f"{source}-{split}" if source == "sumo" else source
+    directory = cache_root() / "shards" / f"{tag}-{digest}"
+    if (directory / "manifest.json").exists():
+        return directory
+    shards.preprocess(
+        source,
+        path,
+        directory,
+        options=options,
+        scene_config=scene_config,
+        centreline_config=centreline_config,
+        workers=workers,
+        max_scenarios=max_scenarios,
+        overwrite=True,
+        progress=progress,
+    )
+    return directory
+
+
+def _stack_graphs(graphs: list) -> Any:
+    if all(g is None for g in graphs):
+        return None
+    return jax.tree.map(lambda *x: np.stack(x), *graphs)
+
+
+class _BatchWithGraph:
+    """Grain batch_fn: stacks records and the model graphs of their scenes (picklable)."""
+
+    def __init__(self, graph_fn: Callable):
+        self.graph_fn = graph_fn
+
+    def __call__(self, records) -> ModelBatch:
+        batch = shards.stack_records(records)
+        graph = None
+        if self.graph_fn is not no_graph:
+            graph = _stack_graphs([self.graph_fn(r.example.scene) for r in records])
+        return ModelBatch(batch.example, graph)
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    return (seed * 1_000_003 + epoch) % 2**32
+
+
+def epoch_batches(
+    reader: ShardReader,
+    batch_size: int,
+    *,
+    seed: int = 0,
+    epoch: int = 0,
+    start_batch: int = 0,
+    shuffle: bool = True,
+    pad_remainder: bool = False,
+    graph_fn: Callable = no_graph,
+    num_threads: int = 2,
+):
+    """The `ModelBatch`es of one epoch, from batch `start_batch` on.
+
+    Training (`shuffle`, no padding): a permutation drawn from (seed, epoch), whole batches only.
+    Evaluation (`pad_remainder`): every record once, the last batch filled with copies whose
+    `example.mask` is False.
+    """
+    import grain
+
+    ds = shards.scene_dataset(reader, shuffle=shuffle, seed=epoch_seed(seed, epoch))
+    if pad_remainder:
+        ds = shards.pad_to_multiple(ds, batch_size)
+    ds = ds.batch(batch_size, drop_remainder=True, batch_fn=_BatchWithGraph(graph_fn))
+    if start_batch:
+        ds = ds[start_batch:]
+    options = grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=2)
+    return ds.to_iter_dataset(options)
+
+
+def batches_per_epoch(reader: ShardReader, batch_size: int) -> int:
+    return len(reader) // batch_size

@@ -1,0 +1,373 @@
+"""The training loop behind `experiments/train.py`: one for every learned model.
+
+A `Task` says what is learned (init, per-example loss, per-example evaluation metrics); the loop
+owns everything else: the optimiser and learning-rate schedule (Optax), data order, data
+parallelism over `jax.devices()` (the batch axis sharded over a 1-D mesh, parameters
+replicated; XLA inserts the gradient all-reduce), checkpoints every N steps and at the end of
+every epoch (`sdwrap.training.checkpoint`), exact resumption, validation after every epoch, a
+progress bar with loss and samples per second, and a long-format `metrics.csv`
+(step, epoch, split, metric, value) that any CSV reader or a TensorBoard importer opens.
+
+Exact resumption: the data order of an epoch is a permutation fixed by (seed, epoch), the
+randomness of step t is `fold_in(key(seed), t)`, and the checkpoint holds parameters and
+optimiser state; a resumed run therefore continues with the batch and key the uninterrupted run
+would have used at that step, and ends with the same parameters.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
+
+from sdwrap import metrics
+from sdwrap.data.shards import Example, ShardReader
+from sdwrap.models.base import no_graph
+from sdwrap.training.checkpoint import Checkpoints
+from sdwrap.training.data import ModelBatch, batches_per_epoch, epoch_batches
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """What a run learns, as pure functions of ONE example (the loop vmaps them).
+
+    init(rng, example, graph) -> params;
+    loss(params, example, graph, rng) -> (scalar, dict of scalar diagnostics);
+    evaluate(params, example, graph) -> dict of scalar metrics (names as in
+      `sdwrap.metrics.prediction_metrics`, so `metrics.summarise` turns them into table units);
+    graph_fn(scene) -> host-side graph of one scene (`sdwrap.models.base.Model.graph_fn`).
+    """
+
+    name: str
+    init: Callable
+    loss: Callable
+    evaluate: Callable
+    graph_fn: Callable = no_graph
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """epochs, batch_size; learning_rate, multiplied by lr_factors[i] from epoch
+    lr_boundaries[i] on (a piecewise-constant schedule, as LaneGCN's and MultiPath++'s);
+    grad_clip: global-norm clipping (0: none); checkpoint_every: steps between checkpoints
+    (and one at the end of every epoch); keep_checkpoints; max_steps: stop after this many steps
+    in total (0: run all epochs), the way a time limit or a kill would; max_eval_scenes: score
+    at most this many val scenes per epoch (0: all); eval_batch_size (0: batch_size);
+    optimizer: "adam" (the papers') or "sgd"."""
+
+    epochs: int = 10
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    lr_boundaries: tuple[int, ...] = ()
+    lr_factors: tuple[float, ...] = ()
+    grad_clip: float = 0.0
+    optimizer: str = "adam"
+    seed: int = 0
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 3
+    max_steps: int = 0
+    max_eval_scenes: int = 0
+    eval_batch_size: int = 0
+    progress: bool = True
+
+
+def learning_rate_schedule(config: TrainConfig, steps_per_epoch: int) -> optax.Schedule:
+    if len(config.lr_boundaries) != len(config.lr_factors):
+        raise ValueError(
+            f"lr_boundaries {config.lr_boundaries} and lr_factors {config.lr_factors} "
+            "must have the same length"
+        )
+    if not config.lr_boundaries:
+        return optax.constant_schedule(config.learning_rate)
+    values = [config.learning_rate, *(config.learning_rate * f for f in config.lr_factors)]
+    boundaries = [b * steps_per_epoch for b in config.lr_boundaries]
+    return optax.join_schedules([optax.constant_schedule(v) for v in values], boundaries=boundaries)
+
+
+def optimizer(config: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
+    makers = {"adam": optax.adam, "sgd": optax.sgd}
+    if config.optimizer not in makers:
+        raise ValueError(f"optimizer {config.optimizer!r}: expected one of {sorted(makers)}")
+    tx = makers[config.optimizer](learning_rate_schedule(config, steps_per_epoch))
+    if config.grad_clip > 0:
+        return optax.chain(optax.clip_by_global_norm(config.grad_clip), tx)
+    return tx
+
+
+def _first_example(reader: ShardReader, graph_fn: Callable):
+    example = reader[0].example
+    graph = None if graph_fn is no_graph else graph_fn(example.scene)
+    return jax.tree.map(jnp.asarray, example), graph
+
+
+class MetricsLog:
+    """Append-only long-format CSV: step, epoch, split, metric, value."""
+
+    FIELDS = ("step", "epoch", "split", "metric", "value")
+
+    def __init__(self, path: Path, resume_step: int | None):
+        self.path = path
+        if resume_step is None or not path.exists():
+            with path.open("w", newline="") as f:
+                csv.writer(f).writerow(self.FIELDS)
+        else:
+            # Rows logged after the checkpoint we resume from would be logged again.
+            with path.open(newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+            with path.open("w", newline="") as f:
+                writer = csv.DictWriter(f, self.FIELDS)
+                writer.writeheader()
+                writer.writerows(rows)
+
+    def write(self, step: int, epoch: int, split: str, values: dict[str, float]) -> None:
+        with self.path.open("a", newline="") as f:
+            writer = csv.writer(f)
+            for name, value in values.items():
+                writer.writerow([step, epoch, split, name, f"{float(value):.6g}"])
+
+
+def _mesh():
+    # Auto axes: XLA propagates the batch sharding through vmap and inserts the all-reduce.
+    return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def make_evaluator(task: Task, mesh=None):
+    """A jitted (params, ModelBatch) -> dict of (B,) per-example metrics."""
+    mesh = mesh or _mesh()
+
+    @jax.jit
+    def evaluate(params, batch: ModelBatch):
+        return jax.vmap(task.evaluate, in_axes=(None, 0, 0))(params, batch.example, batch.graph)
+
+    return evaluate
+
+
+def evaluate_task(
+    task: Task,
+    params,
+    reader: ShardReader,
+    *,
+    batch_size: int = 32,
+    max_scenes: int = 0,
+    progress: bool = False,
+    evaluator=None,
+) -> dict[str, float]:
+    """Mean metrics (`metrics.summarise`) of `task.evaluate` over the records of `reader`."""
+    evaluator = evaluator or make_evaluator(task)
+    rows, seen = [], 0
+    stream = epoch_batches(
+        reader, batch_size, shuffle=False, pad_remainder=True, graph_fn=task.graph_fn
+    )
+    bar = tqdm(desc=f"evaluate {task.name}", unit="scene", disable=not progress, leave=False)
+    for batch in stream:
+        keep = np.asarray(batch.example.mask)
+        if max_scenes:
+            keep &= np.arange(keep.size) < max_scenes - seen
+        values = evaluator(params, batch)
+        rows.append({k: np.asarray(v)[keep] for k, v in values.items()})
+        seen += int(keep.sum())
+        bar.update(int(keep.sum()))
+        if max_scenes and seen >= max_scenes:
+            break
+    bar.close()
+    merged = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+    return metrics.summarise(merged)
+
+
+def train(
+    task: Task,
+    train_reader: ShardReader,
+    val_reader: ShardReader | None,
+    config: TrainConfig,
+    workdir: str | Path,
+    *,
+    resume: bool = False,
+    extra_meta: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train `task`; returns {'params', 'step', 'epoch', 'val': last val summary, 'workdir'}.
+
+    workdir: checkpoints, metrics.csv and run.json go here. With `resume`, the newest good
+    checkpoint is restored and the run continues from its step; without it, a workdir that
+    already holds checkpoints is refused rather than overwritten.
+    """
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    devices = jax.device_count()
+    if config.batch_size % devices:
+        raise ValueError(
+            f"batch_size {config.batch_size} is not divisible by the {devices} devices"
+        )
+    steps_per_epoch = batches_per_epoch(train_reader, config.batch_size)
+    if steps_per_epoch < 1:
+        raise ValueError(
+            f"the training data has {len(train_reader)} scenes, fewer than one batch of "
+            f"{config.batch_size}"
+        )
+    total_steps = config.epochs * steps_per_epoch
+    if config.max_steps:
+        total_steps = min(total_steps, config.max_steps)
+
+    mesh = _mesh()
+    replicated = NamedSharding(mesh, P())
+    sharded = NamedSharding(mesh, P("data"))
+    tx = optimizer(config, steps_per_epoch)
+    init_key, base_key = jax.random.split(jax.random.key(config.seed))
+    example, graph = _first_example(train_reader, task.graph_fn)
+    params = task.init(init_key, example, graph)
+    state = {"params": params, "opt_state": tx.init(params)}
+
+    checkpoints = Checkpoints(workdir / "checkpoints", keep=config.keep_checkpoints)
+    step = 0
+    if checkpoints.steps():
+        if not resume:
+            raise FileExistsError(
+                f"{workdir} already holds checkpoints (steps {checkpoints.steps()}); pass "
+                "resume=True (--resume) to continue that run, or choose another workdir"
+            )
+        restored = checkpoints.restore(state)
+        if restored is not None:
+            step, state, meta = restored
+            if meta.get("steps_per_epoch") != steps_per_epoch:
+                raise ValueError(
+                    f"checkpoint {step} in {workdir} was made with "
+                    f"{meta.get('steps_per_epoch')} steps per epoch, this data gives "
+                    f"{steps_per_epoch}: the training data or batch size changed"
+                )
+    log = MetricsLog(workdir / "metrics.csv", step if step else None)
+    run = {
+        "task": task.name,
+        "config": dataclasses.asdict(config),
+        "steps_per_epoch": steps_per_epoch,
+        "devices": devices,
+        **(extra_meta or {}),
+    }
+    (workdir / "run.json").write_text(json.dumps(run, indent=2, default=str))
+    state = jax.device_put(state, replicated)
+
+    def batch_loss(params, batch: ModelBatch, key):
+        keys = jax.random.split(key, batch.example.mask.shape[0])
+        losses, aux = jax.vmap(task.loss, in_axes=(None, 0, 0, 0))(
+            params, batch.example, batch.graph, keys
+        )
+        weight = batch.example.mask.astype(jnp.float32)
+        count = jnp.maximum(jnp.sum(weight), 1.0)
+        mean = lambda x: jnp.sum(jnp.where(weight > 0, x, 0.0)) / count  # noqa: E731
+        return mean(losses), jax.tree.map(mean, aux)
+
+    @jax.jit
+    def train_step(state, batch, key):
+        (loss, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(
+            state["params"], batch, key
+        )
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        return {"params": params, "opt_state": opt_state}, {"loss": loss, **aux}
+
+    evaluator = make_evaluator(task, mesh)
+
+    def save(at_step: int) -> None:
+        meta = {"step": at_step, "steps_per_epoch": steps_per_epoch, "task": task.name}
+        checkpoints.save(at_step, jax.device_get(state), meta)
+
+    val_summary: dict[str, float] = {}
+    bar = tqdm(
+        total=total_steps,
+        initial=step,
+        desc=f"train {task.name}",
+        unit="step",
+        disable=not config.progress,
+    )
+    started, samples = time.perf_counter(), 0
+    while step < total_steps:
+        epoch, start = divmod(step, steps_per_epoch)
+        stream = epoch_batches(
+            train_reader,
+            config.batch_size,
+            seed=config.seed,
+            epoch=epoch,
+            start_batch=start,
+            graph_fn=task.graph_fn,
+        )
+        for batch in stream:
+            batch = jax.device_put(batch, sharded)
+            state, stats = train_step(state, batch, jax.random.fold_in(base_key, step))
+            step += 1
+            samples += config.batch_size
+            if step % 10 == 0 or step == total_steps:
+                stats = {k: float(v) for k, v in jax.device_get(stats).items()}
+                if not all(math.isfinite(v) for v in stats.values()):
+                    raise FloatingPointError(f"step {step}: non-finite training values {stats}")
+                rate = samples / max(time.perf_counter() - started, 1e-9)
+                bar.set_postfix(loss=f"{stats['loss']:.4f}", samples_per_s=f"{rate:.1f}")
+                log.write(step, epoch, "train", {**stats, "samples_per_s": rate})
+            bar.update(1)
+            if step % config.checkpoint_every == 0:
+                save(step)
+            if step >= total_steps or step % steps_per_epoch == 0:
+                break
+        if step % steps_per_epoch == 0 or step >= total_steps:
+            save(step)
+            if val_reader is not None and step % steps_per_epoch == 0:
+                val_summary = evaluate_task(
+                    task,
+                    state["params"],
+                    val_reader,
+                    batch_size=config.eval_batch_size or config.batch_size,
+                    max_scenes=config.max_eval_scenes,
+                    evaluator=evaluator,
+                )
+                log.write(step, epoch, "val", val_summary)
+                tqdm.write(
+                    f"epoch {epoch + 1}: "
+                    + ", ".join(f"{k} {v:.3f}" for k, v in val_summary.items() if k[0] != "n")
+                )
+    bar.close()
+    checkpoints.close()
+    return {
+        "params": jax.device_get(state["params"]),
+        "step": step,
+        "epoch": step // steps_per_epoch,
+        "val": val_summary,
+        "workdir": str(workdir),
+    }
+
+
+def restore_params(task: Task, reader: ShardReader, workdir: str | Path, config: TrainConfig):
+    """The parameters of the newest good checkpoint of the run in `workdir` (None if none)."""
+    steps_per_epoch = max(batches_per_epoch(reader, config.batch_size), 1)
+    tx = optimizer(config, steps_per_epoch)
+    example, graph = _first_example(reader, task.graph_fn)
+    params = jax.eval_shape(lambda: task.init(jax.random.key(0), example, graph))
+    state = {"params": params, "opt_state": jax.eval_shape(tx.init, params)}
+    checkpoints = Checkpoints(Path(workdir) / "checkpoints")
+    try:
+        restored = checkpoints.restore(state)
+    finally:
+        checkpoints.close()
+    return None if restored is None else restored[1]["params"]
+
+
+__all__ = [
+    "Example",
+    "MetricsLog",
+    "Task",
+    "TrainConfig",
+    "evaluate_task",
+    "make_evaluator",
+    "optimizer",
+    "restore_params",
+    "train",
+]

@@ -1,0 +1,44 @@
+"""Shared fixtures: a tiny SUMO dataset and its scene shards, built once per test session."""
+
+import dataclasses
+import os
+import tempfile
+
+import jax
+import pytest
+
+from sdwrap.data import shards, sumo
+
+# Tests train and evaluate the same small functions many times: compile each once per session
+# (and share the cache with the subprocesses the tests start).
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="sdwrap-jax-cache-"))
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+TINY_SUMO = sumo.SumoConfig(
+    seed=3,
+    num_train=60,
+    num_val=20,
+    num_test=20,
+    scenarios_per_network=40,
+    network_kinds=("grid", "intersection"),
+    network_weights=(0.5, 0.5),
+    warmup_s=20.0,
+    sim_duration_s=60.0,
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_shards(tmp_path_factory):
+    """{'train': dir, 'val': dir}: shard directories of the tiny SUMO dataset's splits."""
+    root = tmp_path_factory.mktemp("tiny_sumo")
+    sumo.generate(TINY_SUMO, cache_dir=root, workers=1, progress=False)
+    fields = dataclasses.asdict(TINY_SUMO)
+    out = {}
+    for split in ("train", "val"):
+        out[split] = root / f"shards_{split}"
+        shards.preprocess(
+            "sumo", str(root), out[split], options={"split": split, **fields}, workers=1,
+            progress=False,
+        )  # fmt: skip
+    return out

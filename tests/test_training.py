@@ -1,0 +1,160 @@
+"""The training loop: loss goes down, resume is exact, damaged checkpoints are named and
+skipped, data parallelism over two host devices gives the single-device result."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from sdwrap.data.shards import ShardReader
+from sdwrap.training import CheckpointError, Checkpoints, TrainConfig, restore_params, train
+from sdwrap.training.tasks import drop_tv_history, lane_scorer_task
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = TrainConfig(epochs=2, batch_size=8, learning_rate=1e-3, checkpoint_every=3, progress=False)
+
+
+@pytest.fixture(scope="module")
+def readers(tiny_shards):
+    return ShardReader(tiny_shards["train"]), ShardReader(tiny_shards["val"])
+
+
+def leaves_equal(a, b):
+    pairs = zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    return all(np.array_equal(x, y) for x, y in pairs)
+
+
+def test_lane_scorer_loss_decreases_and_val_is_scored(readers, tmp_path):
+    task, _ = lane_scorer_task()
+    config = TrainConfig(epochs=6, batch_size=8, learning_rate=1e-3, progress=False)
+    out = train(task, readers[0], readers[1], config, tmp_path)
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    losses = [float(r.split(",")[-1]) for r in rows if ",train,loss," in r]
+    assert len(losses) >= 3 and losses[-1] < losses[0]
+    assert 0.0 <= out["val"]["top1_accuracy"] <= 1.0
+    assert out["val"]["num_scenes"] == len(readers[1])
+    assert json.loads((tmp_path / "run.json").read_text())["task"] == "lane_scorer"
+
+
+def test_resume_after_a_stop_gives_the_uninterrupted_parameters(readers, tmp_path):
+    task, _ = lane_scorer_task()
+    whole = train(task, readers[0], None, CONFIG, tmp_path / "whole")
+    stopped = train(
+        task, readers[0], None, TrainConfig(**{**CONFIG.__dict__, "max_steps": 5}),
+        tmp_path / "split",
+    )  # fmt: skip
+    assert stopped["step"] == 5
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(task, readers[0], None, CONFIG, tmp_path / "split")
+    resumed = train(task, readers[0], None, CONFIG, tmp_path / "split", resume=True)
+    assert resumed["step"] == whole["step"]
+    assert leaves_equal(resumed["params"], whole["params"])
+    assert not leaves_equal(stopped["params"], whole["params"])
+
+
+def test_a_killed_run_resumes_from_its_last_checkpoint(tiny_shards, tmp_path):
+    """SIGKILL in the middle of training, then --resume: same parameters as one whole run."""
+    script = f"""
+import os, signal, sys
+from sdwrap.data.shards import ShardReader
+from sdwrap.training import TrainConfig, train
+from sdwrap.training import loop
+from sdwrap.training.tasks import lane_scorer_task
+task, _ = lane_scorer_task()
+reader = ShardReader({str(tiny_shards["train"])!r})
+config = TrainConfig(epochs=2, batch_size=8, learning_rate=1e-3, checkpoint_every=3,
+                     progress=False)
+if sys.argv[1] == "kill":
+    save = loop.Checkpoints.save
+    def save_then_die(self, step, state, meta):
+        save(self, step, state, meta)
+        if step == 6:
+            os.kill(os.getpid(), signal.SIGKILL)
+    loop.Checkpoints.save = save_then_die
+train(task, reader, None, config, sys.argv[2], resume=sys.argv[1] == "resume")
+"""
+
+    def run(mode, workdir):
+        return subprocess.run(
+            [sys.executable, "-c", script, mode, str(workdir)], cwd=ROOT, capture_output=True,
+            text=True, timeout=300,
+        )  # fmt: skip
+
+    killed = run("kill", tmp_path / "run")
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    assert Checkpoints(tmp_path / "run" / "checkpoints").steps()[-1] == 6
+    assert run("resume", tmp_path / "run").returncode == 0
+    task, _ = lane_scorer_task()
+    reader = ShardReader(tiny_shards["train"])
+    whole = train(task, reader, None, CONFIG, tmp_path / "whole")
+    assert leaves_equal(restore_params(task, reader, tmp_path / "run", CONFIG), whole["params"])
+
+
+def _damage_newest(workdir: Path) -> Path:
+    newest = max((workdir / "checkpoints").iterdir(), key=lambda p: int(p.name))
+    files = sorted(p for p in (newest / "state").rglob("*") if p.is_file() and p.stat().st_size)
+    for f in files:
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    return newest
+
+
+def test_a_damaged_checkpoint_is_named_and_the_previous_one_is_used(readers, tmp_path, capsys):
+    task, _ = lane_scorer_task()
+    config = TrainConfig(**{**CONFIG.__dict__, "max_steps": 6})
+    train(task, readers[0], None, config, tmp_path)
+    steps = Checkpoints(tmp_path / "checkpoints").steps()
+    assert steps[-2:] == [3, 6]
+    newest = _damage_newest(tmp_path)
+    out = train(task, readers[0], None, CONFIG, tmp_path, resume=True)
+    assert str(newest) in capsys.readouterr().out
+    assert out["step"] == CONFIG.epochs * (len(readers[0]) // CONFIG.batch_size)
+    for path in (tmp_path / "checkpoints").iterdir():
+        for f in (path / "state").rglob("*"):
+            if f.is_file() and f.stat().st_size:
+                f.write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="could be restored"):
+        restore_params(task, readers[0], tmp_path, CONFIG)
+
+
+def test_two_host_devices_give_the_single_device_result(tiny_shards, tmp_path):
+    """SGD, because Adam's normalisation turns reduction-order rounding of near-zero gradients
+    into full-size steps; with SGD the parameters are a smooth function of the gradients."""
+    script = f"""
+import sys, numpy as np, jax
+from sdwrap.data.shards import ShardReader
+from sdwrap.training import TrainConfig, train
+from sdwrap.training.tasks import lane_scorer_task
+task, _ = lane_scorer_task()
+out = train(task, ShardReader({str(tiny_shards["train"])!r}), None,
+            TrainConfig(epochs=1, batch_size=8, optimizer="sgd", learning_rate=0.1,
+                        progress=False), sys.argv[1])
+np.savez(sys.argv[1] + "/params.npz", *jax.tree.leaves(out["params"]))
+print("devices", jax.device_count())
+"""
+    results = []
+    for count in (1, 2):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={count}"}
+        workdir = tmp_path / f"d{count}"
+        done = subprocess.run(
+            [sys.executable, "-c", script, str(workdir)], cwd=ROOT, env=env,
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert f"devices {count}" in done.stdout
+        results.append(np.load(workdir / "params.npz"))
+    for key in results[0]:
+        np.testing.assert_allclose(results[0][key], results[1][key], rtol=2e-4, atol=2e-6)
+
+
+def test_history_dropping_keeps_only_the_current_position(readers):
+    scene = readers[1][0].example.scene
+    dropped = drop_tv_history(jax.tree.map(np.asarray, scene))
+    assert np.asarray(dropped.agent_valid[0]).tolist() == [False] * 19 + [True]
+    np.testing.assert_array_equal(dropped.agent_xy[0, -1], scene.agent_xy[0, -1])
+    assert not np.any(dropped.agent_velocity[0])
+    np.testing.assert_array_equal(dropped.agent_xy[1:], scene.agent_xy[1:])
