@@ -81,7 +81,17 @@ class Scenario:
 
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
-    """Fixed shapes and crop settings of a `Scene`."""
+    """Fixed shapes and crop settings of a `Scene`.
+
+    max_drivable_edge_m: boundary edges longer than this are split into equal parts (None: keep
+      the polygons' own edges). A scene attack (`sdwrap.attack`) bends the map by moving edge end
+      points, so a long straight edge would stay straight across a bend; at 2 m, the lane
+      spacing, the chord of the sharpest attack (curvature 0.18 / m) is off the bent boundary
+      by at most 0.18 * 2^2 / 8 = 9 cm. The budget `max_drivable_edges` comes first: where the
+      split edges would not fit, the limit is raised just enough that they do (the longest
+      edges are split the most); only raw edges beyond the budget are an error. With 2 m the
+      SUMO scenes need at most about 1900 edges and the Argoverse 2 sample 639.
+    """
 
     max_agents: int = 64
     max_lanes: int = 256
@@ -89,6 +99,7 @@ class SceneConfig:
     lane_spacing_m: float = 2.0
     max_lane_links: int = 4
     max_drivable_edges: int = 2048
+    max_drivable_edge_m: float | None = 2.0
     crop_radius_m: float = 150.0
     agent_radius_m: float = 100.0
 
@@ -296,8 +307,14 @@ def _split_lane(xy: np.ndarray, points: int) -> list[np.ndarray]:
     return pieces
 
 
-def _boundary_edges(area: shapely.Geometry) -> np.ndarray:
-    """(E, 2, 2) boundary segments of every ring of a polygonal geometry."""
+def _boundary_edges(
+    area: shapely.Geometry, max_edge_m: float | None = None, max_edges: int | None = None
+) -> np.ndarray:
+    """(E, 2, 2) boundary segments of every ring of a polygonal geometry.
+
+    Edges longer than `max_edge_m` are split into equal parts (see `_split_edges`); None keeps
+    the rings' own edges.
+    """
     if area.is_empty:
         return np.zeros((0, 2, 2))
     rings = shapely.get_rings(shapely.get_parts(area))
@@ -306,7 +323,43 @@ def _boundary_edges(area: shapely.Geometry) -> np.ndarray:
         c = shapely.get_coordinates(ring)
         if len(c) >= 2:
             edges.append(np.stack([c[:-1], c[1:]], axis=1))
-    return np.concatenate(edges) if edges else np.zeros((0, 2, 2))
+    edges = np.concatenate(edges) if edges else np.zeros((0, 2, 2))
+    if max_edge_m is None or len(edges) == 0:
+        return edges
+    return _split_edges(edges, max_edge_m, max_edges)
+
+
+def _split_edges(edges: np.ndarray, max_edge_m: float, max_edges: int | None) -> np.ndarray:
+    """(E, 2, 2) edges -> (E', 2, 2), each split into ceil(length / limit) equal parts.
+
+    The limit is `max_edge_m`, raised (by bisection) to the smallest value whose parts fit in
+    `max_edges` when they would not; edges already beyond `max_edges` are returned unsplit for
+    the caller to report.
+    """
+    if not max_edge_m > 0:
+        raise ValueError(f"max_drivable_edge_m is {max_edge_m}; expected a positive length or None")
+    length = np.linalg.norm(edges[:, 1] - edges[:, 0], axis=-1)
+
+    def parts(limit: float) -> np.ndarray:
+        return np.maximum(np.ceil(length / limit), 1).astype(np.int64)
+
+    limit = float(max_edge_m)
+    if max_edges is not None and parts(limit).sum() > max_edges:
+        if len(edges) >= max_edges:
+            return edges
+        lo, hi = limit, float(length.max())  # one part per edge fits at hi
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if parts(mid).sum() > max_edges else (lo, mid)
+        limit = hi
+    k = parts(limit)
+    edge = np.repeat(np.arange(len(edges)), k)
+    step = np.arange(len(edge)) - np.repeat(np.cumsum(k) - k, k)
+    # (1 - t) a + t b is exact at t = 0 and 1 and gives neighbouring parts the same shared point,
+    # so the rings stay closed.
+    t = np.stack([step, step + 1], -1) / k[edge, None]
+    a, b = edges[edge, None, 0], edges[edge, None, 1]
+    return (1.0 - t[..., None]) * a + t[..., None] * b
 
 
 def _pad(array: np.ndarray, shape: tuple[int, ...], fill=0) -> np.ndarray:
@@ -328,7 +381,8 @@ def build_scene(scenario: Scenario, config: SceneConfig = SceneConfig()) -> Scen
     first (the TV always at index 0). Lanes with any point within `crop_radius_m` are resampled
     at `lane_spacing_m`, split into pieces of `lane_points` points (a piece's successor is the
     next piece, a lane's last piece links to its successors' first pieces) and the nearest
-    `max_lanes` pieces are kept. The drivable area is clipped to the crop box.
+    `max_lanes` pieces are kept. The drivable area is clipped to the crop box and its boundary
+    edges are split to at most `max_drivable_edge_m` (within the `max_drivable_edges` budget).
     """
     from sdwrap.validate import validate_scenario  # local: validate imports this module
 
@@ -434,7 +488,7 @@ def build_scene(scenario: Scenario, config: SceneConfig = SceneConfig()) -> Scen
         frame_to_world(np.array([[-r, -r], [r, -r], [r, r], [-r, r]]), origin, yaw)
     )
     area = shapely.intersection(scenario.drivable_area, box)
-    edges_world = _boundary_edges(area)
+    edges_world = _boundary_edges(area, cfg.max_drivable_edge_m, cfg.max_drivable_edges)
     edges = world_to_frame(edges_world, origin, yaw)
     if len(edges) > cfg.max_drivable_edges:
         raise ValueError(
