@@ -674,17 +674,33 @@ def prediction_metrics(
 
     ade, fde, defined = _mode_errors(traj, gt, gt_valid)
     one_hot, has_mode = top1_mode(probabilities, mode_mask)
-    off = off_road_waypoints(
-        traj, scene.drivable_edges, scene.drivable_edge_mask, edge_chunk=edge_chunk
-    )
-    sor, hor = _sor_hor_from_off_road(_select_mode(off, one_hot), None)
     return {
         "min_ade": _min_over_modes(ade, mode_mask, defined),
         "ade_at_min_fde": _ade_at_min_fde(ade, fde, mode_mask, defined),
         "min_fde": _min_over_modes(fde, mode_mask, defined),
         "mr1": _miss_top1(fde, one_hot, has_mode, defined, miss_threshold_m),
-        "orp": _orp_from_off_road(off, probabilities, mode_mask, None),
         "mied": mied(traj, mode_mask),
+        **off_road_metrics(
+            traj, probabilities, mode_mask, scene.drivable_edges, scene.drivable_edge_mask,
+            edge_chunk=edge_chunk,
+        ),
+    }  # fmt: skip
+
+
+def off_road_metrics(
+    trajectories, probabilities, mode_mask, edges, edge_mask, *, edge_chunk: int = 32
+) -> dict[str, jax.Array]:
+    """'orp', 'sor', 'hor' of `prediction_metrics` for trajectories [..., K, Tf, 2] against a
+    drivable area given by its edges [..., E, 2, 2]: on its own, so that predictions made in a
+    perturbed scene can be checked, mapped back, against the original map."""
+    traj = _float(trajectories)
+    probabilities = _float(probabilities)
+    mode_mask = jnp.asarray(mode_mask).astype(bool)
+    one_hot, has_mode = top1_mode(probabilities, mode_mask)
+    off = off_road_waypoints(traj, edges, edge_mask, edge_chunk=edge_chunk)
+    sor, hor = _sor_hor_from_off_road(_select_mode(off, one_hot), None)
+    return {
+        "orp": _orp_from_off_road(off, probabilities, mode_mask, None),
         "sor": jnp.where(has_mode, sor, jnp.nan),
         "hor": jnp.where(has_mode, hor, jnp.nan),
     }

@@ -36,7 +36,14 @@ from matplotlib.path import Path as MplPath  # noqa: E402
 from sdwrap.centrelines import Centrelines  # noqa: E402
 from sdwrap.scene import Scenario, Scene, scene_origin, world_to_frame  # noqa: E402
 
-__all__ = ["FIGURE_SIZE_IN", "DPI", "VIEW_M", "drivable_area_from_edges", "render_scene"]
+__all__ = [
+    "DPI",
+    "FIGURE_SIZE_IN",
+    "VIEW_M",
+    "draw_scene",
+    "drivable_area_from_edges",
+    "render_scene",
+]
 
 VIEW_M = (-60.0, 120.0, -45.0, 45.0)  # x_min, x_max, y_min, y_max in the TV frame [m]
 FIGURE_SIZE_IN = (12.0, 6.0)
@@ -138,26 +145,9 @@ def render_scene(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    x_min, x_max, y_min, y_max = view_m
-    margin = 5.0
-    box = shapely.box(x_min - margin, y_min - margin, x_max + margin, y_max + margin)
-
     fig, ax = plt.subplots(figsize=figure_size_in, dpi=dpi)
     try:
-        for polygon in _polygons(_area_in_view(scene, scenario, box)):
-            ax.add_patch(
-                PathPatch(_polygon_path(polygon), facecolor=_AREA_COLOUR, edgecolor="#bdbdbd",
-                          linewidth=0.5, zorder=0)
-            )  # fmt: skip
-        _draw_lanes(ax, scene)
-        _draw_centrelines(ax, centrelines)
-        _draw_agents(ax, scene)
-        ax.set_xlim(x_min, x_max)
-        ax.set_ylim(y_min, y_max)
-        ax.set_aspect("equal", adjustable="box")
-        ax.set_xlabel("x along the TV heading [m]")
-        ax.set_ylabel("y to the left [m]")
-        ax.grid(True, linewidth=0.3, alpha=0.5)
+        draw_scene(ax, scene, centrelines, scenario=scenario, view_m=view_m)
         ax.legend(loc="upper right", fontsize=7, framealpha=0.85)
         if title:
             ax.set_title(title, fontsize=9)
@@ -166,6 +156,34 @@ def render_scene(
     finally:
         plt.close(fig)
     return path
+
+
+def draw_scene(
+    ax,
+    scene: Scene,
+    centrelines: Centrelines | None = None,
+    *,
+    scenario: Scenario | None = None,
+    view_m: tuple[float, float, float, float] = VIEW_M,
+) -> None:
+    """Draw one TV-frame scene (drivable area, lanes, centrelines, agents) on matplotlib axes."""
+    x_min, x_max, y_min, y_max = view_m
+    margin = 5.0
+    box = shapely.box(x_min - margin, y_min - margin, x_max + margin, y_max + margin)
+    for polygon in _polygons(_area_in_view(scene, scenario, box)):
+        ax.add_patch(
+            PathPatch(_polygon_path(polygon), facecolor=_AREA_COLOUR, edgecolor="#bdbdbd",
+                      linewidth=0.5, zorder=0)
+        )  # fmt: skip
+    _draw_lanes(ax, scene)
+    _draw_centrelines(ax, centrelines)
+    _draw_agents(ax, scene)
+    ax.set_xlim(x_min, x_max)
+    ax.set_ylim(y_min, y_max)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x along the TV heading [m]")
+    ax.set_ylabel("y to the left [m]")
+    ax.grid(True, linewidth=0.3, alpha=0.5)
 
 
 def _draw_lanes(ax, scene: Scene) -> None:

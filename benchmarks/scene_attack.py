@@ -1,0 +1,140 @@
+"""The paper's tables on original and scene-attack-perturbed scenes.
+
+    python benchmarks/scene_attack.py [--models=ca,ca_sd] [--table=main|ablation|all]
+        [--data=sumo:] [--split=val] [--max_scenes=N] [--quick] [--output_dir=DIR]
+
+Table I: original scenes, minADE / minFDE / ORP / MR1 / MIED, for K-hat = 6 (Cartesian models
+and the SD models with greedy sampling, GS) and K-hat = N * 6 (SD, every candidate). Table II:
+per perturbation (smooth turn, double turn, ripple road), minADE / ORP / MR1; scene-attack's
+worst case per scene over the 18 signed powers, then again as the mean over powers. The
+ablation table (`--table=ablation`): every aggregation variant of every SD model on original
+scenes (the paper's appendix). GS and LS use the lane scorer's prior, trained first with its
+default budget when `runs/lane_scorer` has no checkpoint (`--train_missing`).
+
+Writes <output_dir>/tables.md, results.csv, results.json, fig3_perturbations.png (one scene,
+original and the three perturbations) and qualitative.png (predictions on it).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+from absl import app, flags
+
+from sdwrap import benchmark, zoo
+from sdwrap.data.shards import ShardReader
+from sdwrap.training import train
+from sdwrap.training.data import epoch_batches, prepared_shards
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("models", ["ca", "ca_sd"], "rows: ca, ca_sd (learned models as they land)")
+flags.DEFINE_enum("table", "all", ["main", "ablation", "all"], "which tables")
+flags.DEFINE_string("data", "sumo:", "SOURCE:PATH to evaluate on (default: embedded SUMO)")
+flags.DEFINE_string("split", "val", "split of the embedded SUMO data")
+flags.DEFINE_integer("max_scenes", 0, "evaluate at most this many scenes (0: all)")
+flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch (x 18 powers per attack)")
+flags.DEFINE_integer("workers", 2, "processes for the centreline search on perturbed maps")
+flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
+flags.DEFINE_bool("train_missing", True, "train the lane scorer first if it has no checkpoint")
+flags.DEFINE_bool("quick", False, "4 scenes, no training: a smoke test of the whole pipeline")
+flags.DEFINE_string("output_dir", "results/scene_attack", "tables, CSV, JSON and figures")
+flags.DEFINE_bool("figures", True, "draw the figures")
+flags.DEFINE_bool("progress", True, "progress bars")
+
+
+def _lane_prior(reader: ShardReader):
+    prior = zoo.lane_scorer_prior(reader, FLAGS.runs)
+    if prior is None and FLAGS.train_missing and not FLAGS.quick:
+        print("no lane scorer checkpoint: training it with its default budget first")
+        train_reader = ShardReader(prepared_shards("sumo:", "train", progress=FLAGS.progress))
+        train(
+            zoo.task("lane_scorer"),
+            train_reader,
+            None,
+            zoo.train_config("lane_scorer", progress=FLAGS.progress),
+            zoo.run_dir("lane_scorer", FLAGS.runs),
+            resume=True,
+        )
+        prior = zoo.lane_scorer_prior(reader, FLAGS.runs)
+    return prior
+
+
+def _write(results: benchmark.Results, tables: str, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tables.md").write_text(tables + "\n")
+    rows = benchmark.records_of(results)
+    (out / "results.json").write_text(json.dumps(rows, indent=2, default=float))
+    fields = sorted({k for r in rows for k in r}, key=lambda k: (k not in rows[0], k))
+    with (out / "results.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def main(argv):
+    del argv
+    source, _, _ = FLAGS.data.partition(":")
+    data_dir = prepared_shards(FLAGS.data, FLAGS.split, progress=FLAGS.progress)
+    reader = ShardReader(data_dir)
+    max_scenes = 4 if FLAGS.quick else FLAGS.max_scenes
+    scenes = min(len(reader), max_scenes) if max_scenes else len(reader)
+    batch_size = min(FLAGS.batch_size, scenes)
+    entries = [zoo.entry(name, reader, FLAGS.runs) for name in FLAGS.models]
+    wants_sd = any(e.wrapped for e in entries)
+    prior = _lane_prior(reader) if wants_sd else None
+    variants = ["gs", "up_all"]
+    if FLAGS.table in ("ablation", "all"):
+        variants += ["privileged", "ls", "km", "up"]
+    batches = epoch_batches(reader, batch_size, shuffle=False, pad_remainder=True)
+    batches = (b for i, b in enumerate(batches) if i < math.ceil(scenes / batch_size))
+    began = time.perf_counter()
+    results = benchmark.run(
+        entries, batches, variants=variants, prior=prior, workers=FLAGS.workers,
+        progress=FLAGS.progress, total=scenes,
+    )  # fmt: skip
+    seconds = time.perf_counter() - began
+    where = f"{source} {FLAGS.split}" if source == "sumo" else FLAGS.data
+    parts = [
+        f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s "
+        f"({jax.device_count()} {jax.default_backend()} device(s)); lane prior: "
+        f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}"
+    ]
+    main_results = _select(results, ("gs", "up_all", benchmark.CARTESIAN))
+    if FLAGS.table in ("main", "all"):
+        parts += ["## Table I: original scenes", benchmark.markdown(*benchmark.table_original(
+            main_results))]  # fmt: skip
+        for reduce, what in (
+            ("worst", "worst case per scene over the 18 powers"),
+            ("mean", "mean over the 18 powers"),
+        ):
+            table = benchmark.table_attacks(main_results, reduce)
+            parts += [f"## Table II: perturbed scenes, {what}", benchmark.markdown(*table)]
+    if FLAGS.table in ("ablation", "all"):
+        parts += ["## Appendix table: aggregation variants on original scenes",
+                  benchmark.markdown(*benchmark.table_original(results))]  # fmt: skip
+    tables = "\n\n".join(parts)
+    print(tables)
+    out = Path(FLAGS.output_dir)
+    _write(results, tables, out)
+    if FLAGS.figures:
+        from sdwrap.figures import perturbation_figure, qualitative_figure
+
+        example = reader[0].example
+        perturbation_figure(example, out / "fig3_perturbations.png", power=5)
+        qualitative_figure(example, entries, prior, out / "qualitative.png", power=5)
+    print(f"\nwrote {out}/tables.md, results.csv, results.json" + (
+        ", fig3_perturbations.png, qualitative.png" if FLAGS.figures else ""))  # fmt: skip
+
+
+def _select(results: benchmark.Results, variants) -> benchmark.Results:
+    keep = {e: tuple(v for v in vs if v in variants) for e, vs in results.variants.items()}
+    return benchmark.Results(results.values, keep, results.num_scenes, results.lane_prior)
+
+
+if __name__ == "__main__":
+    app.run(main)

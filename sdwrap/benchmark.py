@@ -1,0 +1,332 @@
+"""The scene-attack benchmark: models on original and perturbed scenes, the paper's tables.
+
+Shape legend: B scenes per batch, G = 18 signed powers, N centrelines, K modes.
+
+For every batch of preprocessed scenes (`sdwrap.data.shards` records: a scene and its
+centrelines) and every model ("entry"):
+  original   the scene as recorded; metrics against its ground truth and drivable area;
+  attacks    each of `sdwrap.attack.ATTACKS` under each of the G signed powers: the whole scene
+             perturbed in JAX (`perturb_all_powers`), the centreline search run again on the
+             perturbed map (host side, worker processes), the model run on the perturbed scene,
+             displacement metrics against the re-timed pseudo ground truth, and off-road checks
+             of the predictions mapped back by the inverse shear onto the ORIGINAL drivable area
+             (scene-attack's protocol, spec section 1.7).
+A wrapped (SD) entry gives its N * K candidates to every requested aggregation variant
+(`sdwrap.aggregate`): GS and LS use the lane scorer's prior when one is given.
+
+Per-scene results are kept per power, so a summary can take scene-attack's worst case per scene
+(the max over the G powers, taken separately for every metric, as scene-attack does for SOR and
+HOR) and also the mean over powers; which the paper used is not stated (spec 2.5).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import multiprocessing
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from sdwrap import aggregate, attack, metrics
+from sdwrap.centrelines import CentrelineConfig, Centrelines, find_centrelines, training_centreline
+from sdwrap.models.base import no_graph
+from sdwrap.scene import Prediction, Scene
+from sdwrap.wrapper import wrap_predict
+
+ORIGINAL = "original"
+CARTESIAN = "-"
+# Metrics whose worst case is their maximum over powers; the others are averaged.
+WORST_IS_MAX = ("min_ade", "ade_at_min_fde", "min_fde", "mr1", "orp", "sor", "hor")
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """One model row group. predict(scene, graph) -> `Prediction` for one scene in any frame;
+    wrapped: run through the Frenet wrapper (an SD model) or directly (Cartesian);
+    graph_fn: the model's host-side graph of a numpy scene (frame independent, so the original
+    scene's graph serves its perturbed versions: a shear keeps the lane topology)."""
+
+    name: str
+    predict: Callable[[Scene, Any], Prediction]
+    wrapped: bool
+    graph_fn: Callable = no_graph
+
+
+Prior = Callable[[Scene, Centrelines], jax.Array]
+
+
+def _predictions(entry: Entry, variants, prior: Prior | None, scene, lines, graph):
+    """{variant: Prediction} of one entry on one scene."""
+    if not entry.wrapped:
+        return {CARTESIAN: entry.predict(scene, graph)}
+    c = wrap_predict(
+        lambda s: entry.predict(s, graph), scene, lines.xy, lines.point_mask, lines.mask
+    )
+    p_c = None if prior is None else prior(scene, lines)
+    star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
+    out = {}
+    for v in variants:
+        if v in ("gs", "ls") and p_c is None:
+            # A uniform prior, named as such in the tables (`variant_label`).
+            out[v] = aggregate.greedy_sampling(c, None) if v == "gs" else aggregate.uniform_prior(c)
+        else:
+            out[v] = aggregate.aggregate(v, c, prior=p_c, centreline_index=star)
+    return out
+
+
+def make_original_step(entry: Entry, variants, prior: Prior | None):
+    """Jitted (scenes (B), lines (B), graphs (B)) -> {variant: {metric: (B,)}}."""
+
+    def one(scene, lines, graph):
+        preds = _predictions(entry, variants, prior, scene, lines, graph)
+        return {v: metrics.prediction_metrics(p, scene) for v, p in preds.items()}
+
+    return jax.jit(jax.vmap(one))
+
+
+def make_attack_step(entry: Entry, variants, prior: Prior | None):
+    """Jitted (perturbed scenes (S), their lines (S), graphs (S), attack index (), powers (S),
+    original drivable edges (S, E, 2, 2) and masks) -> {variant: {metric: (S,)}}; off-road
+    metrics are those of the predictions mapped back by the inverse shear, on the original map.
+    The attack is an argument, not a constant, so one compilation serves all three."""
+
+    def one(scene, lines, graph, kind, power, edges, edge_mask):
+        preds = _predictions(entry, variants, prior, scene, lines, graph)
+        out = {}
+        for v, p in preds.items():
+            # Off-road is checked on the original map below, not on the perturbed edges.
+            no_map = scene.replace(
+                drivable_edges=scene.drivable_edges[:1],
+                drivable_edge_mask=jnp.zeros_like(scene.drivable_edge_mask[:1]),
+            )
+            m = metrics.prediction_metrics(p, no_map)
+            back = attack.unshear(p.trajectories, kind, power)
+            m.update(metrics.off_road_metrics(back, p.probabilities, p.mode_mask, edges, edge_mask))
+            out[v] = m
+        return out
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, 0, 0, 0)))
+
+
+def _find(scene: Scene, config: CentrelineConfig) -> Centrelines:
+    return find_centrelines(scene, config)
+
+
+class CentrelineSearch:
+    """`find_centrelines` over many scenes, in worker processes (spawned: no forked JAX)."""
+
+    def __init__(self, workers: int, config: CentrelineConfig = CentrelineConfig()):
+        self.config = config
+        self.pool = None
+        if workers > 1:
+            context = multiprocessing.get_context("spawn")
+            self.pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=context)
+
+    def __call__(self, scenes: Sequence[Scene]) -> Centrelines:
+        if self.pool is None:
+            found = [_find(s, self.config) for s in scenes]
+        else:
+            chunk = max(1, len(scenes) // 8)
+            found = list(self.pool.map(_find, scenes, [self.config] * len(scenes), chunksize=chunk))
+        return jax.tree.map(lambda *x: np.stack(x), *found)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+def _unstack(tree, count: int) -> list:
+    return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(count)]
+
+
+@dataclasses.dataclass
+class Results:
+    """Per-scene metrics: values[(entry, variant, setting)][metric] is (S,) for the original
+    setting and (S, G) for an attack; variants[entry] lists that entry's variants."""
+
+    values: dict[tuple[str, str, str], dict[str, np.ndarray]]
+    variants: dict[str, tuple[str, ...]]
+    num_scenes: int
+    lane_prior: bool
+
+    def summary(self, entry: str, variant: str, setting: str, reduce: str = "worst"):
+        """Table numbers (`metrics.summarise` units) of one cell; `reduce` over the powers of an
+        attack: 'worst' (per metric, the max over powers for errors and off-road rates, the
+        mean for MIED) or 'mean'."""
+        values = self.values[(entry, variant, setting)]
+        if setting != ORIGINAL:
+            values = {
+                k: (
+                    np.nanmax(v, -1)
+                    if reduce == "worst" and k in WORST_IS_MAX
+                    else np.nanmean(v, -1)
+                )
+                for k, v in values.items()
+            }
+        return metrics.summarise(values)
+
+
+def run(
+    entries: Sequence[Entry],
+    records: Iterable,
+    *,
+    variants: Sequence[str] = ("gs", "up_all"),
+    prior: Prior | None = None,
+    attacks: Sequence[str] = attack.ATTACKS,
+    workers: int = 2,
+    progress: bool = True,
+    total: int | None = None,
+) -> Results:
+    """Evaluate `entries` on batches of records (`sdwrap.training.data.ModelBatch`es of
+    preprocessed scenes; padding copies, `example.mask` False, are dropped)."""
+    kinds = {a: np.int32(attack.attack_index(a)) for a in attacks}
+    steps = {
+        e.name: (make_original_step(e, variants, prior), make_attack_step(e, variants, prior))
+        for e in entries
+    }
+    perturb = jax.jit(jax.vmap(lambda s, k: attack.perturb_all_powers(s, k)[0], (0, None)))
+    powers = np.asarray(attack.SIGNED_POWERS, np.float32)
+    g = len(powers)
+    search = CentrelineSearch(workers)
+    rows: dict[tuple[str, str, str], list[dict[str, np.ndarray]]] = {}
+    count = 0
+    bar = tqdm(total=total, desc="scene attack", unit="scene", disable=not progress)
+    try:
+        for batch in records:
+            keep = np.asarray(batch.example.mask)
+            b = keep.size
+            scenes, lines = batch.example.scene, batch.example.centrelines
+            graphs = {e.name: _graphs(e, scenes, b) for e in entries}
+            for e in entries:
+                original, _ = steps[e.name]
+                out = original(scenes, lines, graphs[e.name])
+                for v, m in out.items():
+                    rows.setdefault((e.name, v, ORIGINAL), []).append(
+                        {k: np.asarray(x)[keep] for k, x in m.items()}
+                    )
+            for a in attacks:
+                perturbed = perturb(scenes, kinds[a])  # leaves (B, G, ...)
+                flat = jax.tree.map(_flatten_powers, perturbed)
+                found = search(_unstack(flat, b * g))
+                edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
+                edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
+                power = np.tile(powers, b)
+                for e in entries:
+                    graph = jax.tree.map(lambda x: np.repeat(x, g, axis=0), graphs[e.name])
+                    out = steps[e.name][1](flat, found, graph, kinds[a], power, edges, edge_mask)
+                    for v, m in out.items():
+                        rows.setdefault((e.name, v, a), []).append(
+                            {k: np.asarray(x).reshape(b, g)[keep] for k, x in m.items()}
+                        )
+            count += int(keep.sum())
+            bar.update(int(keep.sum()))
+    finally:
+        bar.close()
+        search.close()
+    if not count:
+        raise ValueError("no scene to evaluate")
+    values = {
+        key: {k: np.concatenate([r[k] for r in parts]) for k in parts[0]}
+        for key, parts in rows.items()
+    }
+    used = {e.name: (CARTESIAN,) if not e.wrapped else tuple(variants) for e in entries}
+    return Results(values, used, count, prior is not None)
+
+
+def _flatten_powers(x) -> np.ndarray:
+    """(B, G, ...) -> (B * G, ...)."""
+    x = np.asarray(x)
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
+def _graphs(entry: Entry, scenes, b: int):
+    if entry.graph_fn is no_graph:
+        return None
+    per_scene = [entry.graph_fn(s) for s in _unstack(jax.tree.map(np.asarray, scenes), b)]
+    return jax.tree.map(lambda *x: np.stack(x), *per_scene)
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables.
+
+VARIANT_LABELS = {
+    CARTESIAN: ("-", "6"),
+    "privileged": ("privileged", "6"),
+    "up_all": ("uniform / all", "N·6"),
+    "gs": ("greedy-sampling", "6"),
+    "ls": ("lane-scoring", "6"),
+    "km": ("clustering", "6"),
+    "up": ("uniform", "6"),
+}
+TABLE1_METRICS = (
+    ("min_ade_m", "minADE [m]"),
+    ("min_fde_m", "minFDE [m]"),
+    ("orp_pct", "ORP [%]"),
+    ("mr1_pct", "MR1 [%]"),
+    ("mied_m", "MIED [m]"),
+)
+TABLE2_METRICS = (("min_ade_m", "minADE"), ("orp_pct", "ORP"), ("mr1_pct", "MR1"))
+
+
+def variant_label(variant: str, lane_prior: bool) -> tuple[str, str]:
+    label, k_hat = VARIANT_LABELS[variant]
+    if variant in ("gs", "ls") and not lane_prior:
+        label += " (uniform prior: no lane scorer)"
+    return label, k_hat
+
+
+def _cells(results: Results):
+    for entry, variants in results.variants.items():
+        for v in variants:
+            yield entry, v
+
+
+def table_original(results: Results) -> tuple[list[str], list[list[str]]]:
+    """Table I: original scenes, every (entry, variant)."""
+    header = ["Model", "prior / selection", "K̂", *(t for _, t in TABLE1_METRICS)]
+    body = []
+    for entry, v in _cells(results):
+        s = results.summary(entry, v, ORIGINAL)
+        label, k_hat = variant_label(v, results.lane_prior)
+        body.append([entry, label, k_hat, *(f"{s[k]:.3f}" if k.endswith("_m") else
+                                            f"{s[k]:.1f}" for k, _ in TABLE1_METRICS)])  # fmt: skip
+    return header, body
+
+
+def table_attacks(results: Results, reduce: str = "worst") -> tuple[list[str], list[list[str]]]:
+    """Table II: per attack, minADE / ORP / MR1 of every (entry, variant)."""
+    attacks = sorted({s for (_, _, s) in results.values if s != ORIGINAL}, key=attack.ATTACKS.index)
+    header = ["Model", "K̂"]
+    for a in attacks:
+        header += [f"{a} {t}" for _, t in TABLE2_METRICS]
+    body = []
+    for entry, v in _cells(results):
+        row = [entry if v == CARTESIAN else f"{entry} ({variant_label(v, results.lane_prior)[0]})",
+               variant_label(v, results.lane_prior)[1]]  # fmt: skip
+        for a in attacks:
+            s = results.summary(entry, v, a, reduce)
+            row += [f"{s['min_ade_m']:.3f}", f"{s['orp_pct']:.1f}", f"{s['mr1_pct']:.1f}"]
+        body.append(row)
+    return header, body
+
+
+def markdown(header: list[str], body: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    return "\n".join(lines)
+
+
+def records_of(results: Results) -> list[dict[str, Any]]:
+    """Every cell's summary as flat rows (for CSV / JSON)."""
+    out = []
+    for entry, v, setting in sorted(results.values):
+        reduces = ("original",) if setting == ORIGINAL else ("worst", "mean")
+        for reduce in reduces:
+            s = results.summary(entry, v, setting, "worst" if reduce == "original" else reduce)
+            out.append({"model": entry, "variant": v, "setting": setting, "reduce": reduce, **s})
+    return out
