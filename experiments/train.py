@@ -1,10 +1,14 @@
 """Train (or, for the parameter-free baselines, evaluate) a motion predictor.
 
     python experiments/train.py --model=ca_sd [--data=av2:DIR] [--max_scenarios=N]
+    python experiments/train.py --model=lane_scorer [--epochs=N] [--batch_size=N]
+        [--workdir=runs/lane_scorer] [--resume] [--max_steps=N]
 
-Models available now: ca, ca_sd (constant acceleration, Cartesian and along every centreline).
-The learned models (lanegcn*, mpp*, lane_scorer) are not implemented yet and are refused with a
-message rather than run as a stand-in.
+Baselines (ca, ca_sd: constant acceleration, Cartesian and along every centreline) are
+evaluated on --split. Learned models train on the train split of --data (preprocessed into
+cached shards on first use) with their paper defaults (`sdwrap.zoo.TRAIN_CONFIGS`), validate
+after every epoch, checkpoint to --workdir and continue an interrupted run with --resume.
+Models not implemented yet are refused with a message rather than run as a stand-in.
 """
 
 from __future__ import annotations
@@ -15,8 +19,12 @@ from pathlib import Path
 
 from absl import app, flags
 
+from sdwrap import zoo
 from sdwrap.data import sources
+from sdwrap.data.shards import ShardReader
 from sdwrap.evaluate import BASELINES, evaluate_baseline
+from sdwrap.training import train
+from sdwrap.training.data import prepared_shards
 
 FLAGS = flags.FLAGS
 _SHARED_AV2 = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2" / "motion_forecasting"
@@ -29,10 +37,11 @@ PLANNED = (
     "mpp_sd",
     "mpp_do",
     "mpp_nh",
-    "lane_scorer",
 )
 
-flags.DEFINE_enum("model", "ca_sd", BASELINES + PLANNED, "which model to train or evaluate")
+flags.DEFINE_enum(
+    "model", "ca_sd", BASELINES + zoo.LEARNED + PLANNED, "which model to train or evaluate"
+)
 flags.DEFINE_string(
     "data",
     "sumo:",
@@ -41,8 +50,14 @@ flags.DEFINE_string(
 )
 flags.DEFINE_string("split", "val", "split of the embedded SUMO dataset to evaluate on")
 flags.DEFINE_integer("max_scenarios", 0, "evaluate at most this many scenarios (0: all)")
-flags.DEFINE_integer("batch_size", 32, "scenes per jitted batch")
+flags.DEFINE_integer("batch_size", 0, "scenes per batch (0: the model's default; 32 for baselines)")
 flags.DEFINE_string("report", "", "write the metrics as JSON to this file")
+flags.DEFINE_integer("epochs", 0, "training epochs (0: the model's default)")
+flags.DEFINE_float("learning_rate", 0.0, "base learning rate (0: the model's default)")
+flags.DEFINE_string("workdir", "", "checkpoints and logs (default: runs/<model>)")
+flags.DEFINE_bool("resume", False, "continue the run in --workdir from its newest checkpoint")
+flags.DEFINE_integer("max_steps", 0, "stop after this many training steps in total (0: all)")
+flags.DEFINE_bool("progress", True, "progress bars")
 
 
 def load(data: str):
@@ -56,17 +71,36 @@ def load(data: str):
     return sources.iter_scenarios(source, path, **options)
 
 
+def train_learned(name: str) -> dict[str, float]:
+    overrides = {"progress": FLAGS.progress}
+    for field in ("epochs", "batch_size", "learning_rate", "max_steps"):
+        if getattr(FLAGS, field):
+            overrides[field] = getattr(FLAGS, field)
+    config = zoo.train_config(name, **overrides)
+    split = {"progress": FLAGS.progress, "max_scenarios": FLAGS.max_scenarios}
+    train_reader = ShardReader(prepared_shards(FLAGS.data, "train", **split))
+    val_reader = ShardReader(prepared_shards(FLAGS.data, "val", **split))
+    workdir = FLAGS.workdir or zoo.run_dir(name)
+    out = train(zoo.task(name), train_reader, val_reader, config, workdir, resume=FLAGS.resume)
+    print(f"\ntrained {name}: step {out['step']} (epoch {out['epoch']}), checkpoints in {workdir}")
+    return out["val"]
+
+
 def main(argv):
     del argv
-    if FLAGS.model not in BASELINES:
+    if FLAGS.model in zoo.LEARNED:
+        summary = train_learned(FLAGS.model)
+    elif FLAGS.model in BASELINES:
+        scenarios = load(FLAGS.data)
+        if FLAGS.max_scenarios:
+            scenarios = itertools.islice(scenarios, FLAGS.max_scenarios)
+        summary = evaluate_baseline(FLAGS.model, scenarios, batch_size=FLAGS.batch_size or 32)
+    else:
+        available = ", ".join(BASELINES + zoo.LEARNED)
         raise app.UsageError(
-            f"--model={FLAGS.model} is not implemented yet; available: {', '.join(BASELINES)}"
+            f"--model={FLAGS.model} is not implemented yet; available: {available}"
         )
-    scenarios = load(FLAGS.data)
-    if FLAGS.max_scenarios:
-        scenarios = itertools.islice(scenarios, FLAGS.max_scenarios)
-    summary = evaluate_baseline(FLAGS.model, scenarios, batch_size=FLAGS.batch_size)
-    print(f"\n| metric ({FLAGS.model}) | value |\n|---|---|")
+    print(f"\n| metric ({FLAGS.model}, val) | value |\n|---|---|")
     for key, value in summary.items():
         print(f"| {key} | {value:.3f} |")
     if FLAGS.report:

@@ -63,10 +63,14 @@ def qualitative_figure(example, entries, prior, path: str | Path, power: int = 5
     )  # fmt: skip
     try:
         for row, entry in zip(axes, entries, strict=True):
+            predict = jax.jit(
+                lambda scene, lines, graph, entry=entry: next(
+                    iter(_predictions(entry, ("gs",), prior, scene, lines, graph).values())
+                )
+            )
             for ax, (title, scene, lines) in zip(row, versions, strict=True):
-                graph = None if entry.graph_fn is None else entry.graph_fn(scene)
-                preds = _predictions(entry, ("gs",), prior, scene, lines, graph)
-                pred = jax.tree.map(np.asarray, next(iter(preds.values())))
+                graph = entry.graph_fn(scene)
+                pred = jax.tree.map(np.asarray, predict(scene, lines, graph))
                 draw_scene(ax, scene, None, view_m=VIEW_M)
                 for traj, p, ok in zip(pred.trajectories, pred.probabilities, pred.mode_mask,
                                        strict=True):  # fmt: skip

@@ -1,0 +1,100 @@
+"""The scene-attack benchmark: per-power results match a direct computation, the reductions are
+the ones documented, and the script runs end to end on the real Argoverse 2 sample."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from roads import AV2_SAMPLE
+
+from sdwrap import attack, benchmark, metrics
+from sdwrap.data.shards import ShardReader
+from sdwrap.models.constant_acceleration import constant_acceleration
+from sdwrap.training.data import epoch_batches
+
+ROOT = Path(__file__).resolve().parents[1]
+CA = benchmark.Entry("CA", lambda scene, graph: constant_acceleration(scene), False)
+CA_SD = benchmark.Entry("CA-SD", lambda scene, graph: constant_acceleration(scene), True)
+
+
+@pytest.fixture(scope="module")
+def smooth_turn_results(tiny_shards):
+    reader = ShardReader(tiny_shards["val"])
+    batches = epoch_batches(reader, 2, shuffle=False)
+    first = next(iter(batches))
+    results = benchmark.run(
+        [CA, CA_SD], [first], variants=("gs", "up_all"), attacks=("smooth_turn",), workers=1,
+        progress=False,
+    )  # fmt: skip
+    return results, first
+
+
+def test_per_power_results_match_a_direct_computation(smooth_turn_results):
+    """Scene 0 under smooth turn P = +5, recomputed by hand: perturb, predict with CA, check the
+    prediction mapped back by the inverse shear against the original drivable area."""
+    results, batch = smooth_turn_results
+    scene = jax.tree.map(lambda x: np.asarray(x)[0], batch.example.scene)
+    g = attack.SIGNED_POWERS.index(5)
+    perturbed, _ = attack.perturb_scene(scene, "smooth_turn", 5)
+    pred = constant_acceleration(perturbed)
+    back = attack.unshear(pred.trajectories, "smooth_turn", 5)
+    orp = metrics.off_road_probability(
+        back, pred.probabilities, pred.mode_mask, scene.drivable_edges, scene.drivable_edge_mask
+    )
+    direct = metrics.prediction_metrics(pred, perturbed)
+    cell = results.values[("CA", benchmark.CARTESIAN, "smooth_turn")]
+    assert cell["orp"].shape == (2, len(attack.SIGNED_POWERS))
+    np.testing.assert_allclose(cell["orp"][0, g], float(orp), atol=1e-6)
+    np.testing.assert_allclose(cell["min_ade"][0, g], float(direct["min_ade"]), atol=1e-4)
+    original = results.values[("CA", benchmark.CARTESIAN, benchmark.ORIGINAL)]
+    unperturbed = metrics.prediction_metrics(constant_acceleration(scene), scene)
+    np.testing.assert_allclose(original["orp"][0], float(unperturbed["orp"]), atol=1e-6)
+
+
+def test_worst_case_is_the_max_over_powers_and_mied_is_averaged(smooth_turn_results):
+    results, _ = smooth_turn_results
+    cell = results.values[("CA-SD", "gs", "smooth_turn")]
+    worst = results.summary("CA-SD", "gs", "smooth_turn", "worst")
+    mean = results.summary("CA-SD", "gs", "smooth_turn", "mean")
+    assert worst["orp_pct"] == pytest.approx(100 * np.mean(np.max(cell["orp"], -1)))
+    assert worst["min_ade_m"] == pytest.approx(np.mean(np.max(cell["min_ade"], -1)))
+    assert mean["min_ade_m"] == pytest.approx(np.mean(cell["min_ade"]))
+    assert worst["mied_m"] == pytest.approx(np.mean(cell["mied"]))
+    assert worst["min_ade_m"] >= mean["min_ade_m"]
+    header, body = benchmark.table_attacks(results)
+    assert header[2:] == ["smooth_turn minADE", "smooth_turn ORP", "smooth_turn MR1"]
+    assert [row[0] for row in body] == ["CA", "CA-SD (greedy-sampling (uniform prior: no lane "
+                                        "scorer))", "CA-SD (uniform / all)"]  # fmt: skip
+
+
+@pytest.mark.skipif(not AV2_SAMPLE.exists(), reason="AV2 sample not available")
+def test_the_script_on_the_argoverse_2_sample_keeps_ca_sd_on_the_road(tmp_path):
+    """End to end: shards, perturbations, centreline search on the perturbed maps, tables, CSV,
+    JSON and figures; CA-SD's worst-case ORP on every attack is at least 90% below CA's."""
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [sys.executable, "benchmarks/scene_attack.py", "--quick", f"--data=av2:{AV2_SAMPLE}",
+         "--table=main", f"--output_dir={out}", "--progress=false", "--workers=1"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+        env={**__import__("os").environ, "SDWRAP_CACHE": str(tmp_path / "cache")},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "## Table I: original scenes" in done.stdout
+    for name in ("tables.md", "results.csv", "results.json", "fig3_perturbations.png",
+                 "qualitative.png"):  # fmt: skip
+        assert (out / name).stat().st_size > 0
+    rows = json.loads((out / "results.json").read_text())
+
+    def orp(model, variant, setting):
+        reduce = "worst" if setting != "original" else "original"
+        key = (model, variant, setting, reduce)
+        (row,) = [r for r in rows if (r["model"], r["variant"], r["setting"], r["reduce"]) == key]
+        return row["orp_pct"]
+
+    for setting in attack.ATTACKS:
+        assert orp("CA", "-", setting) > 0
+        assert orp("CA-SD", "gs", setting) <= 0.1 * orp("CA", "-", setting)
