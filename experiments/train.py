@@ -40,8 +40,12 @@ PLANNED = (
 )
 
 flags.DEFINE_enum(
-    "model", "ca_sd", BASELINES + zoo.LEARNED + PLANNED, "which model to train or evaluate"
+    "model",
+    "ca_sd",
+    BASELINES + zoo.LEARNED + tuple(p for p in PLANNED if p not in zoo.LEARNED),
+    "which model to train or evaluate",
 )
+flags.DEFINE_enum("config", "small", ["small", "paper"], "model size and training schedule")
 flags.DEFINE_string(
     "data",
     "sumo:",
@@ -76,12 +80,14 @@ def train_learned(name: str) -> dict[str, float]:
     for field in ("epochs", "batch_size", "learning_rate", "max_steps"):
         if getattr(FLAGS, field):
             overrides[field] = getattr(FLAGS, field)
-    config = zoo.train_config(name, **overrides)
+    config = zoo.train_config(name, FLAGS.config, **overrides)
     split = {"progress": FLAGS.progress, "max_scenarios": FLAGS.max_scenarios}
     train_reader = ShardReader(prepared_shards(FLAGS.data, "train", **split))
     val_reader = ShardReader(prepared_shards(FLAGS.data, "val", **split))
     workdir = FLAGS.workdir or zoo.run_dir(name)
-    out = train(zoo.task(name), train_reader, val_reader, config, workdir, resume=FLAGS.resume)
+    prior = None if name == "lane_scorer" else zoo.lane_scorer_prior(val_reader)
+    task = zoo.task(name, FLAGS.config, prior=prior)
+    out = train(task, train_reader, val_reader, config, workdir, resume=FLAGS.resume)
     print(f"\ntrained {name}: step {out['step']} (epoch {out['epoch']}), checkpoints in {workdir}")
     return out["val"]
 

@@ -12,35 +12,87 @@ from pathlib import Path
 
 from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
+from sdwrap.models.base import Model
 from sdwrap.models.constant_acceleration import constant_acceleration
 from sdwrap.training import TrainConfig, restore_params
-from sdwrap.training.tasks import lane_scorer_task
+from sdwrap.training.tasks import lane_scorer_task, model_input, predictor_task
 
 DEFAULT_RUNS = Path("runs")
 BASELINES = ("ca", "ca_sd")
-LEARNED = ("lane_scorer",)
-
-# The paper's appendix: ten epochs at lr 1e-4, batch 128.
-TRAIN_CONFIGS = {
-    "lane_scorer": TrainConfig(epochs=10, batch_size=128, learning_rate=1e-4, checkpoint_every=200),
+# A predictor name is <family>[_sd|_do|_nh]: the frame it trains in, or its history option.
+FAMILIES = ("mpp",)
+VARIANTS = {
+    "": ("cartesian", "full"),
+    "_sd": ("sd", "full"),
+    "_do": ("cartesian", "dropout"),
+    "_nh": ("cartesian", "none"),
 }
-DISPLAY = {"ca": "CA", "ca_sd": "CA-SD", "lane_scorer": "lane scorer"}
+PREDICTORS = tuple(f + v for f in FAMILIES for v in VARIANTS)
+LEARNED = ("lane_scorer", *PREDICTORS)
+
+TRAIN_CONFIGS = {
+    # The paper's appendix: ten epochs at lr 1e-4, batch 128.
+    "lane_scorer": TrainConfig(epochs=10, batch_size=128, learning_rate=1e-4, checkpoint_every=200),
+    # The CPU budget of the `small` config (<= 30 min on 2 cores for the 20k SUMO scenes); the
+    # paper's schedule is `PAPER_TRAIN_CONFIGS`, for accelerators.
+    "mpp": TrainConfig(
+        epochs=4, batch_size=32, learning_rate=1e-3, lr_boundaries=(3,), lr_factors=(0.3,),
+        grad_clip=0.4, checkpoint_every=200, max_eval_scenes=500,
+    ),
+}  # fmt: skip
+# The paper: MultiPath++ 100 epochs, batch 128, lr 1e-4 halved every 20 epochs.
+PAPER_TRAIN_CONFIGS = {
+    "mpp": TrainConfig(
+        epochs=100, batch_size=128, learning_rate=1e-4, lr_boundaries=(20, 40, 60, 80),
+        lr_factors=(0.5, 0.25, 0.125, 0.0625), grad_clip=0.4, checkpoint_every=1000,
+    ),
+}  # fmt: skip
+DISPLAY = {"ca": "CA", "ca_sd": "CA-SD", "lane_scorer": "lane scorer", "mpp": "MultiPath++"}
+
+
+def split_name(name: str) -> tuple[str, str, str]:
+    """'mpp_sd' -> ('mpp', 'sd', 'full'): family, training frame, history option."""
+    for family in FAMILIES:
+        for suffix, (frame, history) in VARIANTS.items():
+            if name == family + suffix:
+                return family, frame, history
+    raise ValueError(f"unknown predictor {name!r}; available: {', '.join(PREDICTORS)}")
+
+
+def display_name(name: str) -> str:
+    if name in DISPLAY:
+        return DISPLAY[name]
+    family, _, _ = split_name(name)
+    return DISPLAY[family] + name[len(family) :].replace("_", "-").upper()
+
+
+def model(family: str, config: str = "small") -> Model:
+    if family == "mpp":
+        from sdwrap.models.multipath import multipath_model
+
+        return multipath_model(config)
+    raise ValueError(f"unknown model family {family!r}")
 
 
 def run_dir(name: str, runs: str | Path = DEFAULT_RUNS) -> Path:
     return Path(runs) / name
 
 
-def train_config(name: str, **overrides) -> TrainConfig:
-    if name not in TRAIN_CONFIGS:
-        raise ValueError(f"no training for {name!r}; trainable: {', '.join(TRAIN_CONFIGS)}")
-    return dataclasses.replace(TRAIN_CONFIGS[name], **overrides)
+def train_config(name: str, config: str = "small", **overrides) -> TrainConfig:
+    key = name if name == "lane_scorer" else split_name(name)[0]
+    table = PAPER_TRAIN_CONFIGS if config == "paper" else TRAIN_CONFIGS
+    if key not in table:
+        raise ValueError(f"no {config} training config for {name!r}")
+    return dataclasses.replace(table[key], **overrides)
 
 
-def task(name: str):
+def task(name: str, config: str = "small", prior: Prior | None = None):
+    """The training `Task` of a named model (SD predictors validate with `prior` for GS)."""
     if name == "lane_scorer":
         return lane_scorer_task()[0]
-    raise ValueError(f"unknown model {name!r}")
+    family, frame, history = split_name(name)
+    return predictor_task(model(family, config), frame=frame, history=history, prior=prior,
+                          name=name)  # fmt: skip
 
 
 def lane_scorer_prior(reader: ShardReader, runs: str | Path = DEFAULT_RUNS) -> Prior | None:
@@ -55,11 +107,26 @@ def lane_scorer_prior(reader: ShardReader, runs: str | Path = DEFAULT_RUNS) -> P
     return lambda scene, lines: model.prior(params, scene, lines)
 
 
-def entry(name: str, reader: ShardReader, runs: str | Path = DEFAULT_RUNS) -> Entry:
-    """The benchmark `Entry` of a named model (learned ones from their checkpoints)."""
-    del reader, runs
+def trained(name: str, runs: str | Path = DEFAULT_RUNS) -> bool:
+    return (run_dir(name, runs) / "checkpoints").exists()
+
+
+def entry(
+    name: str, reader: ShardReader, runs: str | Path = DEFAULT_RUNS, config: str = "small"
+) -> Entry:
+    """The benchmark `Entry` of a named model (learned ones from their newest checkpoint)."""
     if name == "ca":
         return Entry(DISPLAY[name], lambda scene, graph: constant_acceleration(scene), False)
     if name == "ca_sd":
         return Entry(DISPLAY[name], lambda scene, graph: constant_acceleration(scene), True)
-    raise ValueError(f"unknown benchmark model {name!r}; available: {', '.join(BASELINES)}")
+    family, frame, history = split_name(name)
+    net = model(family, config)
+    params = restore_params(task(name, config), reader, run_dir(name, runs),
+                            train_config(name, config))  # fmt: skip
+    if params is None:
+        raise FileNotFoundError(f"{name} has no checkpoint in {run_dir(name, runs)}; train it")
+
+    def predict(scene, graph):
+        return net.apply(params, model_input(scene, history), graph)
+
+    return Entry(display_name(name), predict, frame == "sd", net.graph_fn)

@@ -158,3 +158,20 @@ def test_history_dropping_keeps_only_the_current_position(readers):
     np.testing.assert_array_equal(dropped.agent_xy[0, -1], scene.agent_xy[0, -1])
     assert not np.any(dropped.agent_velocity[0])
     np.testing.assert_array_equal(dropped.agent_xy[1:], scene.agent_xy[1:])
+
+
+def test_an_sd_predictor_with_history_dropout_trains_and_validates_through_the_wrapper(
+    readers, tmp_path
+):
+    """MultiPath++ (tiny) trained in the frame of C* with its loss in Frenet coordinates and
+    the TV history dropped in half the samples; validation runs it through the wrapper (GS)."""
+    from sdwrap.models.multipath import multipath_model
+    from sdwrap.training.tasks import predictor_task
+
+    task = predictor_task(multipath_model("tiny"), frame="sd", history="dropout")
+    config = TrainConfig(epochs=3, batch_size=8, learning_rate=3e-3, progress=False)
+    out = train(task, readers[0], readers[1], config, tmp_path)
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    losses = [float(r.split(",")[-1]) for r in rows if ",train,loss," in r]
+    assert losses[-1] < losses[0]
+    assert np.isfinite(out["val"]["min_ade_m"]) and 0 <= out["val"]["orp_pct"] <= 100

@@ -336,6 +336,14 @@ def train(
                 )
     bar.close()
     checkpoints.close()
+    if val_reader is not None and not val_summary:
+        # Stopped inside an epoch (max_steps) or resumed at the end: still report val.
+        val_summary = evaluate_task(
+            task, state["params"], val_reader,
+            batch_size=config.eval_batch_size or config.batch_size,
+            max_scenes=config.max_eval_scenes, evaluator=evaluator,
+        )  # fmt: skip
+        log.write(step, step // steps_per_epoch, "val", val_summary)
     return {
         "params": jax.device_get(state["params"]),
         "step": step,

@@ -8,10 +8,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from sdwrap import aggregate, metrics
 from sdwrap.centrelines import training_centreline
 from sdwrap.data.shards import Example
+from sdwrap.models.base import Model
 from sdwrap.models.lane_scorer import LaneScorerConfig, LaneScorerModel, heading_baseline
 from sdwrap.training.loop import Task
+from sdwrap.wrapper import frame_of_training_centreline, wrap_predict
 
 
 def lane_scorer_task(config: LaneScorerConfig = LaneScorerConfig(), history_steps: int = 20):
@@ -69,3 +72,53 @@ def maybe_drop_tv_history(scene, rng, probability: float):
     drop = jax.random.bernoulli(rng, probability)
     dropped = drop_tv_history(scene)
     return jax.tree.map(lambda a, b: jnp.where(drop, a, b), dropped, scene)
+
+
+FRAMES = ("cartesian", "sd")
+HISTORIES = ("full", "dropout", "none")
+HISTORY_DROPOUT = 0.5
+
+
+def model_input(scene, history: str, rng=None):
+    """The scene a predictor sees: its TV history kept ("full"), dropped in half the training
+    samples ("dropout", given an rng; kept at inference) or always dropped ("none")."""
+    if history == "none":
+        return drop_tv_history(scene)
+    if history == "dropout" and rng is not None:
+        return maybe_drop_tv_history(scene, rng, HISTORY_DROPOUT)
+    return scene
+
+
+def predictor_task(
+    model: Model, *, frame: str = "cartesian", history: str = "full", prior=None, name=None
+) -> Task:
+    """A `Model` trained in the TV frame ("cartesian") or in the frame of C* with the loss in
+    Frenet coordinates ("sd"), with the TV history kept, dropped out or removed. Validation runs
+    the model as the benchmark does: directly, or through the wrapper with greedy sampling
+    (the lane scorer's `prior(scene, centrelines)` if given, else a uniform prior)."""
+    if frame not in FRAMES or history not in HISTORIES:
+        raise ValueError(f"frame {frame!r} / history {history!r}: expected {FRAMES} / {HISTORIES}")
+
+    def init(rng, example: Example, graph):
+        return model.init(rng, example.scene, graph)
+
+    def loss(params, example: Example, graph, rng):
+        history_rng, model_rng = jax.random.split(rng)
+        scene, lines = example.scene, example.centrelines
+        if frame == "sd":
+            star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
+            scene = frame_of_training_centreline(scene, lines.xy, lines.point_mask, star)
+        return model.loss(params, model_input(scene, history, history_rng), graph, model_rng)
+
+    def evaluate(params, example: Example, graph):
+        predict = lambda s: model.apply(params, model_input(s, history), graph)  # noqa: E731
+        scene, lines = example.scene, example.centrelines
+        if frame == "cartesian":
+            pred = predict(scene)
+        else:
+            c = wrap_predict(predict, scene, lines.xy, lines.point_mask, lines.mask)
+            p_c = None if prior is None else prior(scene, lines)
+            pred = aggregate.greedy_sampling(c, p_c)
+        return metrics.prediction_metrics(pred, scene)
+
+    return Task(name or model.name, init, loss, evaluate, model.graph_fn)
