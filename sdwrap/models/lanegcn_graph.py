@@ -1,0 +1,301 @@
+"""LaneGCN's lane graph on the host: node-level predecessor/successor lists, dilated, and the
+left/right neighbours, padded to fixed shapes (numpy).
+
+Shape legend: L lane pieces, Pl points per piece, P = Pl - 1 nodes per piece, N = L * P nodes,
+S = `max_lane_links`, R relations (2 * num_scales + 2), X extra edges (padded).
+
+A node is one segment of a lane piece, between points i and i + 1 (LaneGCN's "lane node"); node
+id = piece * P + i. The topology does not depend on the frame the scene is later expressed in,
+so it is computed once per scene (on the Cartesian TV-frame scene) and reused for every Frenet
+frame of that scene (`sdwrap.models.base`).
+
+Relations, as in the official `get_lane_graph` / `dilated_nbrs` / `preprocess` (u receives,
+v sends):
+- `pre0`: u = node i + 1 of a piece, v = node i; and u = the first node of a piece, v = the last
+  node of each of its predecessor pieces. `suc0` is the same with successors.
+- `pre{k}`, `suc{k}` for k = 1 .. num_scales - 1: the pairs of the boolean matrix power
+  A^(2^k) of the scale-0 adjacency, i.e. joined by a walk of exactly 2^k steps.
+- `left` / `right`: for each node u, the nearest node v (centre distance) among the nodes of the
+  piece's left (right) neighbour piece and that piece's predecessors and successors, kept if
+  closer than `cross_dist_m` and the two segment headings differ by less than pi/4. At most one
+  per node. (The official `cross_angle` is set but never applied, so it is left out here too.)
+
+Layout. Almost every (receiver, relation) has at most one sender: on the SUMO scenes only forks
+and merges give more (at most 3 or 4, and about 0.5 extra edges per valid node). So each
+relation's first sender per receiver sits in a dense (N, R) table, which the model reads with
+one gather and no scatter, and the rest go to a short flat list of X = ceil(f * N) extra edges
+(f = `extra_edges_per_node`) that is segment-summed. The dense table has an exact bound; the
+extra list has none (forks multiply walks), so its size is measured: `graph_counts` reports what
+a scene needs (SUMO: at most 1.7 N with 128 or 256 pieces), and `lanegcn_graph` raises a
+ValueError naming the factor when a scene does not fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from flax import struct
+from scipy import sparse
+
+from sdwrap.scene import Scene, SceneConfig
+
+HEADING_GATE_RAD = 0.25 * math.pi
+
+
+def relation_names(num_scales: int) -> tuple[str, ...]:
+    """The relations in table order: pre0.., suc0.., left, right."""
+    pre = tuple(f"pre{k}" for k in range(num_scales))
+    suc = tuple(f"suc{k}" for k in range(num_scales))
+    return pre + suc + ("left", "right")
+
+
+@dataclasses.dataclass(frozen=True)
+class GraphLimits:
+    """Fixed sizes of one scene's lane graph.
+
+    num_lanes, nodes_per_lane, max_lane_links: L, P = Pl - 1 (N = L * P nodes) and S.
+    names: the R relations; num_scales: dilations 2^0 .. 2^(num_scales - 1).
+    extra_edges_per_node: f, the extra-edge budget X = ceil(f * N).
+    cross_dist_m: the left/right search radius.
+    """
+
+    num_lanes: int
+    nodes_per_lane: int
+    max_lane_links: int
+    num_scales: int
+    extra_edges_per_node: float
+    cross_dist_m: float
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return relation_names(self.num_scales)
+
+    @property
+    def num_nodes(self) -> int:
+        return self.num_lanes * self.nodes_per_lane
+
+    @property
+    def num_extra(self) -> int:
+        return int(math.ceil(self.extra_edges_per_node * self.num_nodes))
+
+
+def graph_limits(
+    scene_config: SceneConfig,
+    num_scales: int = 6,
+    extra_edges_per_node: float = 2.0,
+    cross_dist_m: float = 6.0,
+) -> GraphLimits:
+    """The graph shapes of scenes built with `scene_config` (see the module docstring)."""
+    if scene_config.lane_points < 2:
+        raise ValueError(f"SceneConfig.lane_points={scene_config.lane_points}: need >= 2")
+    return GraphLimits(
+        num_lanes=scene_config.max_lanes,
+        nodes_per_lane=scene_config.lane_points - 1,
+        max_lane_links=scene_config.max_lane_links,
+        num_scales=num_scales,
+        extra_edges_per_node=extra_edges_per_node,
+        cross_dist_m=cross_dist_m,
+    )
+
+
+@struct.dataclass
+class LaneGraph:
+    """One scene's lane graph (numpy; batches stack along a leading axis).
+
+    senders (N, R) int32, mask (N, R) bool: the first sender of each (receiver, relation).
+    extra_receivers, extra_senders, extra_relations (X,) int32, extra_mask (X,) bool: the other
+      edges. Empty slots hold 0 and mask False.
+    """
+
+    senders: np.ndarray
+    mask: np.ndarray
+    extra_receivers: np.ndarray
+    extra_senders: np.ndarray
+    extra_relations: np.ndarray
+    extra_mask: np.ndarray
+
+
+# ----------------------------------------------------------------------------------------------
+# Node geometry and the scale-0 links.
+
+
+def node_geometry(lane_xy: np.ndarray, lane_point_mask: np.ndarray):
+    """Centres (L, P, 2), segment vectors (L, P, 2) and validity (L, P) of the lane nodes."""
+    a, b = lane_xy[:, :-1], lane_xy[:, 1:]
+    valid = lane_point_mask[:, :-1] & lane_point_mask[:, 1:]
+    return 0.5 * (a + b), b - a, valid
+
+
+def _scale0_pairs(scene: Scene, valid: np.ndarray, forward: bool) -> tuple[np.ndarray, ...]:
+    """(u, v) of `suc0` (forward) or `pre0`: within pieces, then across piece links."""
+    lanes, nodes = valid.shape
+    ids = np.arange(lanes * nodes).reshape(lanes, nodes)
+    inner = valid[:, 1:]  # node i + 1 exists (then node i does too: masks are prefixes)
+    first, second = ids[:, :-1][inner], ids[:, 1:][inner]
+    u_in, v_in = (first, second) if forward else (second, first)
+
+    has_node = valid.any(-1)
+    last = np.maximum(valid.sum(-1) - 1, 0)
+    links = np.asarray(scene.lane_successors if forward else scene.lane_predecessors)
+    own, slot = np.nonzero(links >= 0)
+    other = links[own, slot]
+    ok = has_node[own] & has_node[other]
+    own, other = own[ok], other[ok]
+    if forward:  # the last node of a piece receives from the first node of each successor
+        u_x, v_x = ids[own, last[own]], ids[other, 0]
+    else:  # the first node of a piece receives from the last node of each predecessor
+        u_x, v_x = ids[own, 0], ids[other, last[other]]
+    return np.concatenate([u_in, u_x]), np.concatenate([v_in, v_x])
+
+
+def _dilated(u: np.ndarray, v: np.ndarray, num_nodes: int, num_scales: int) -> list:
+    """[(u, v)] for A^(2^k), k = 0 .. num_scales - 1, sorted by (u, v); boolean products."""
+    mat = sparse.csr_matrix(
+        (np.ones(len(u), np.int32), (u, v)), shape=(num_nodes, num_nodes), dtype=np.int32
+    )
+    mat.sum_duplicates()
+    mat.data[:] = 1
+    out = []
+    for k in range(num_scales):
+        if k:
+            mat = mat @ mat
+            mat.data[:] = 1  # a boolean product: walk counts would overflow on ring roads
+        mat.sort_indices()
+        coo = mat.tocoo()
+        out.append((coo.row.astype(np.int32), coo.col.astype(np.int32)))
+    return out
+
+
+def _side_pairs(scene: Scene, ctr, vec, valid, side: np.ndarray, cross_dist_m: float):
+    """(u, v) of the left or right relation (see the module docstring)."""
+    nodes = valid.shape[1]
+    succ = np.asarray(scene.lane_successors)
+    pred = np.asarray(scene.lane_predecessors)
+    nbr = np.asarray(side)
+    own = np.nonzero((nbr >= 0) & valid.any(-1))[0]  # only pieces that have a neighbour
+    if len(own) == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32)
+    # Candidate pieces per piece: the neighbour, its predecessors and its successors (-1: none).
+    cand = np.concatenate([nbr[own, None], pred[nbr[own]], succ[nbr[own]]], axis=1)
+    c_ok = cand >= 0
+    c_safe = np.where(c_ok, cand, 0)
+    c_ctr = ctr[c_safe].reshape(len(own), -1, 2)  # (L', C * P, 2)
+    c_valid = (valid[c_safe] & c_ok[..., None]).reshape(len(own), -1)
+    c_ids = (c_safe[..., None] * nodes + np.arange(nodes)).reshape(len(own), -1)
+
+    diff = ctr[own][:, :, None, :] - c_ctr[:, None, :, :]  # (L', P, C * P, 2)
+    dist2 = np.where(c_valid[:, None, :], np.einsum("...i,...i->...", diff, diff), np.inf)
+    best = np.argmin(dist2, axis=-1)  # (L', P)
+    best_dist2 = np.take_along_axis(dist2, best[..., None], -1)[..., 0]
+    v = np.take_along_axis(c_ids, best, -1)
+    u = own[:, None] * nodes + np.arange(nodes)
+    keep = valid[own] & (best_dist2 < cross_dist_m**2)
+    u, v = u[keep], v[keep]
+    flat_vec = vec.reshape(-1, 2)
+    t1 = np.arctan2(flat_vec[u, 1], flat_vec[u, 0])
+    t2 = np.arctan2(flat_vec[v, 1], flat_vec[v, 0])
+    dt = np.abs(t1 - t2)
+    dt = np.where(dt > np.pi, np.abs(dt - 2 * np.pi), dt)
+    ok = dt < HEADING_GATE_RAD
+    return u[ok].astype(np.int32), v[ok].astype(np.int32)
+
+
+def _check_shapes(scene: Scene, limits: GraphLimits) -> None:
+    if np.ndim(scene.lane_xy) != 3:
+        raise ValueError(
+            f"lanegcn_graph takes one scene (lane_xy (L, Pl, 2)), got lane_xy of shape "
+            f"{np.shape(scene.lane_xy)}; build graphs per scene and stack them"
+        )
+    lanes, points = np.shape(scene.lane_xy)[:2]
+    links = np.shape(scene.lane_successors)[-1]
+    expected = (limits.num_lanes, limits.nodes_per_lane + 1, limits.max_lane_links)
+    if (lanes, points, links) != expected:
+        raise ValueError(
+            f"scene has {lanes} lanes of {points} points with {links} links each, but the model "
+            f"was built for SceneConfig.max_lanes={expected[0]}, lane_points={expected[1]} and "
+            f"max_lane_links={expected[2]}"
+        )
+
+
+def relation_pairs(scene: Scene, limits: GraphLimits) -> dict[str, tuple[np.ndarray, ...]]:
+    """Unpadded (u, v) int32 arrays of every relation of one numpy scene."""
+    _check_shapes(scene, limits)
+    lane_xy = np.asarray(scene.lane_xy, np.float64)
+    ctr, vec, valid = node_geometry(lane_xy, np.asarray(scene.lane_point_mask, bool))
+    n = limits.num_nodes
+    pairs = {}
+    for kind, forward in (("pre", False), ("suc", True)):
+        u, v = _scale0_pairs(scene, valid, forward)
+        for k, uv in enumerate(_dilated(u, v, n, limits.num_scales)):
+            pairs[f"{kind}{k}"] = uv
+    pairs["left"] = _side_pairs(scene, ctr, vec, valid, scene.lane_left, limits.cross_dist_m)
+    pairs["right"] = _side_pairs(scene, ctr, vec, valid, scene.lane_right, limits.cross_dist_m)
+    return pairs
+
+
+def graph_counts(scene: Scene, limits: GraphLimits) -> dict[str, int]:
+    """What a scene needs, for sizing the budget: edges per relation, extra edges (beyond the
+    first sender of a receiver), and valid nodes."""
+    pairs = relation_pairs(scene, limits)
+    counts = {name: len(u) for name, (u, _) in pairs.items()}
+    counts["extra"] = sum(len(u) - len(np.unique(u)) for u, _ in pairs.values())
+    _, _, valid = node_geometry(np.asarray(scene.lane_xy), np.asarray(scene.lane_point_mask))
+    counts["nodes"] = int(valid.sum())
+    return counts
+
+
+def lanegcn_graph(scene: Scene, limits: GraphLimits) -> LaneGraph:
+    """The padded `LaneGraph` of one scene with numpy leaves (fixed shapes from `limits`).
+
+    Raises ValueError naming `LaneGCNConfig.extra_edges_per_node` when the scene has more extra
+    edges than the budget, and naming the `SceneConfig` fields when its shapes do not match.
+    """
+    pairs = relation_pairs(scene, limits)
+    n, names = limits.num_nodes, limits.names
+    senders = np.zeros((n, len(names)), np.int32)
+    mask = np.zeros((n, len(names)), bool)
+    extra = []
+    for r, name in enumerate(names):
+        u, v = pairs[name]  # sorted by receiver
+        first = np.concatenate([[True], u[1:] != u[:-1]]) if len(u) else np.zeros(0, bool)
+        senders[u[first], r] = v[first]
+        mask[u[first], r] = True
+        rest = ~first
+        extra.append((u[rest], v[rest], np.full(int(rest.sum()), r, np.int32)))
+    eu, ev, er = (np.concatenate(parts) for parts in zip(*extra, strict=True))
+    budget = limits.num_extra
+    if len(eu) > budget:
+        raise ValueError(
+            f"lane graph: the scene needs {len(eu)} extra edges (receivers with more than one "
+            f"sender in a relation, at forks and merges), more than the budget {budget} = "
+            f"ceil(LaneGCNConfig.extra_edges_per_node={limits.extra_edges_per_node} x "
+            f"{n} nodes); raise that factor"
+        )
+
+    def pad(x):
+        out = np.zeros(budget, x.dtype)
+        out[: len(x)] = x
+        return out
+
+    return LaneGraph(
+        senders=senders,
+        mask=mask,
+        extra_receivers=pad(eu.astype(np.int32)),
+        extra_senders=pad(ev.astype(np.int32)),
+        extra_relations=pad(er),
+        extra_mask=pad(np.ones(len(eu), bool)),
+    )
+
+
+__all__ = [
+    "GraphLimits",
+    "LaneGraph",
+    "graph_counts",
+    "graph_limits",
+    "lanegcn_graph",
+    "node_geometry",
+    "relation_names",
+    "relation_pairs",
+]

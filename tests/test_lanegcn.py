@@ -1,0 +1,473 @@
+"""LaneGCN (`sdwrap.models.lanegcn`, `sdwrap.models.lanegcn_graph`): parameter count, lane-graph
+topology on hand-built roads, the featurizer, the loss against a loop reference, and the model
+under jit and vmap on real scenes, in Cartesian and Frenet frames, with padding, and overfitting.
+
+The hand-built road (TV on `a`, heading +x; `l` is the left neighbour lane of `a` and `b`):
+
+    l:  ==================================================>          y = 3.5
+    a:  ---------------------------->o----- b ------------>          y = 0
+                                      \\
+                                       c (bends left)
+
+Lane pieces hold 11 points at 2 m (10 nodes of 2 m); node id = piece * 10 + index in piece.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from roads import NUM_FUTURE, NUM_HISTORY, arc, graph, lane_area, line, then_straight
+
+from sdwrap.centrelines import find_centrelines
+from sdwrap.frenet import scene_to_frenet
+from sdwrap.models import lanegcn as lg
+from sdwrap.models.lanegcn_graph import (
+    GraphLimits,
+    graph_counts,
+    graph_limits,
+    lanegcn_graph,
+    relation_pairs,
+)
+from sdwrap.scene import AgentType, Scenario, SceneConfig, build_scene, stack_scenes
+
+SCENE = SceneConfig(max_agents=8, max_lanes=32, crop_radius_m=80.0)
+TINY = lg.get_config("tiny")
+
+
+# ----------------------------------------------------------------------------------------------
+# Hand-built scenes.
+
+
+def fork_lanes(with_left: bool = True):
+    a = line((-60.0, 0.0), (0.0, 0.0))
+    b = line((0.0, 0.0), (60.0, 0.0))
+    c = arc((0.0, 0.0), 0.0, 25.0, math.pi / 2)
+    lanes = graph(a=(a, ("b", "c")), b=(b, ()), c=(c, ("c2",)), c2=(then_straight(c, 30.0), ()))
+    if with_left:
+        lanes = dict(lanes)
+        lanes["l"] = dataclasses.replace(
+            graph(l=(line((-60.0, 3.5), (60.0, 3.5)), ()))["l"], right_neighbour="a"
+        )
+        for name in ("a", "b"):
+            lanes[name] = dataclasses.replace(lanes[name], left_neighbour="l")
+    return lanes
+
+
+def track(start, velocity, steps=NUM_HISTORY + NUM_FUTURE):
+    """(T, 2) constant-velocity track passing `start` at the current step."""
+    t = (np.arange(steps) - (NUM_HISTORY - 1)) * 0.1
+    return np.asarray(start, float) + t[:, None] * np.asarray(velocity, float)
+
+
+def fork_scenario(shift_m: float = 0.0) -> Scenario:
+    """TV on lane a, one car ahead on b, one on the left lane (with a gap in its history)."""
+    lanes = fork_lanes()
+    tracks = np.stack(
+        [
+            track((0.0, 0.0), (10.0 + shift_m, 0.0)),
+            track((15.0, 0.2), (8.0, 0.0)),
+            track((-5.0, 3.5), (12.0, 0.0)),
+        ]
+    )
+    valid = np.ones(tracks.shape[:2], bool)
+    valid[2, 3:6] = False  # a gap: only the run after it counts
+    return Scenario(
+        scenario_id="fork",
+        tracks_xy=tracks,
+        tracks_valid=valid,
+        agent_types=np.full(3, int(AgentType.VEHICLE)),
+        tv_index=0,
+        lanes=lanes,
+        drivable_area=lane_area(lanes),
+        num_history=NUM_HISTORY,
+    )
+
+
+@pytest.fixture(scope="module")
+def model():
+    return lg.lanegcn_model("tiny", SCENE)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [build_scene(fork_scenario(shift), SCENE) for shift in (0.0, 2.0)]
+
+
+@pytest.fixture(scope="module")
+def batched(model):
+    """jit(vmap) of apply and of value_and_grad of the mean loss, shared by the tests."""
+    apply = jax.jit(jax.vmap(model.apply, in_axes=(None, 0, 0)))
+
+    def mean_loss(params, scenes, graphs):
+        losses, aux = jax.vmap(model.loss, in_axes=(None, 0, 0, None))(
+            params, scenes, graphs, jax.random.key(0)
+        )
+        return jnp.mean(losses), aux
+
+    return apply, jax.jit(jax.value_and_grad(mean_loss, has_aux=True))
+
+
+def chain_scene(scenario, config=SCENE):
+    return build_scene(scenario, config)
+
+
+# ----------------------------------------------------------------------------------------------
+# Parameter counts and building blocks.
+
+
+def test_paper_config_has_the_official_3701161_parameters():
+    model = lg.lanegcn_model("paper", SceneConfig())
+    params = jax.eval_shape(lambda: model.init(jax.random.key(0), None, None))
+    assert lg.count_params(params) == 3_701_161
+    # The per-module counts of ../shared/specs/models.md section 1.12.
+    count = {k: lg.count_params(v) for k, v in params.items()}
+    assert count["actor_net"] == 422_720
+    mapnet = sum(count[k] for k in count if k.startswith(("map_input", "map_seg", "map_fuse")))
+    assert mapnet == 1_084_672
+    assert count["a2m_meta"] + count["a2m_att0"] + count["a2m_att1"] == 282_624
+    assert sum(count[f"m2m_fuse{i}"] for i in range(4)) == 1_050_624
+    assert count["m2a_att0"] + count["m2a_att1"] == 265_472
+    assert count["pred_net"] == 329_577
+    small = lg.lanegcn_model("small", SceneConfig())
+    small_params = jax.eval_shape(lambda: small.init(jax.random.key(0), None, None))
+    assert lg.count_params(small_params) < 200_000
+
+
+def test_upsampling_is_pytorch_linear_with_align_corners_false():
+    x = jax.random.normal(jax.random.key(0), (2, 5, 3))
+    prev = jnp.concatenate([x[:, :1], x[:, :-1]], 1)
+    nxt = jnp.concatenate([x[:, 1:], x[:, -1:]], 1)
+    expected = jnp.stack([0.75 * x + 0.25 * prev, 0.75 * x + 0.25 * nxt], 2).reshape(2, 10, 3)
+    np.testing.assert_allclose(lg.upsample_linear(x, 10), expected, atol=1e-6)
+
+
+def test_conv_padding_is_symmetric_like_pytorch():
+    from flax import nnx
+
+    conv = lg.ConvGN(1, 1, 3, 2, False, nnx.Rngs(0))
+    kernel = np.asarray(conv.conv.kernel[...])[:, 0, 0]
+    x = np.arange(1.0, 7.0)
+    out = np.asarray(conv.conv(jnp.asarray(x)[None, :, None]))[0, :, 0]
+    padded = np.concatenate([[0.0], x, [0.0]])
+    expected = [padded[i : i + 3] @ kernel for i in range(0, 6, 2)]
+    np.testing.assert_allclose(out, expected, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------
+# Host-side topology.
+
+
+def walks(succ: dict[int, set[int]], start: int, steps: int) -> set[int]:
+    """Nodes reached from `start` by exactly `steps` steps (a reference for the matrix power)."""
+    frontier = {start}
+    for _ in range(steps):
+        frontier = set().union(*(succ.get(n, set()) for n in frontier))
+    return frontier
+
+
+def pair_set(uv) -> set[tuple[int, int]]:
+    return set(zip(uv[0].tolist(), uv[1].tolist(), strict=True))
+
+
+def test_straight_chain_has_the_dilated_neighbours_of_a_path():
+    lanes = graph(a=(line((-60.0, 0.0), (100.0, 0.0)), ()))
+    scene = chain_scene(dataclasses.replace(fork_scenario(), lanes=lanes))
+    limits = graph_limits(SCENE)
+    pairs = relation_pairs(scene, limits)
+    # 160 m at 2 m: 80 nodes in 8 pieces of 10, in driving order, so node id = position.
+    assert int(scene.lane_mask.sum()) == 8
+    for k in range(6):
+        d = 2**k
+        assert pair_set(pairs[f"pre{k}"]) == {(g, g - d) for g in range(d, 80)}
+        assert pair_set(pairs[f"suc{k}"]) == {(g, g + d) for g in range(80 - d)}
+    assert len(pairs["left"][0]) == 0 and len(pairs["right"][0]) == 0
+    g = lanegcn_graph(scene, limits)
+    assert g.senders.shape == (320, 14) and not g.extra_mask.any()
+    np.testing.assert_array_equal(
+        g.senders[40], [39, 38, 36, 32, 24, 8, 41, 42, 44, 48, 56, 72, 0, 0]
+    )
+    np.testing.assert_array_equal(g.mask[79, 6:12], False)  # the last node has no successor
+
+
+def test_fork_dilated_lists_match_walks_and_the_packing_keeps_every_edge():
+    scene = chain_scene(fork_scenario())
+    limits = graph_limits(SCENE)
+    pairs = relation_pairs(scene, limits)
+    suc0 = {}
+    for u, v in pair_set(pairs["suc0"]):
+        suc0.setdefault(u, set()).add(v)
+    pre0 = {}
+    for u, v in pair_set(pairs["pre0"]):
+        pre0.setdefault(u, set()).add(v)
+    nodes = sorted(set(suc0) | set(pre0) | {v for s in suc0.values() for v in s})
+    # The fork: a's last node has two successors (b's and c's first nodes).
+    assert max(len(s) for s in suc0.values()) == 2
+    for k in range(6):
+        expect_suc = {(u, v) for u in nodes for v in walks(suc0, u, 2**k)}
+        expect_pre = {(u, v) for u in nodes for v in walks(pre0, u, 2**k)}
+        assert pair_set(pairs[f"suc{k}"]) == expect_suc, k
+        assert pair_set(pairs[f"pre{k}"]) == expect_pre, k
+    # Every relation round-trips through the dense first-sender table plus the extra list.
+    g = lanegcn_graph(scene, limits)
+    for r, name in enumerate(limits.names):
+        u = np.nonzero(g.mask[:, r])[0]
+        packed = set(zip(u.tolist(), g.senders[u, r].tolist(), strict=True))
+        extra = g.extra_mask & (g.extra_relations == r)
+        packed |= set(
+            zip(g.extra_receivers[extra].tolist(), g.extra_senders[extra].tolist(), strict=True)
+        )
+        assert packed == pair_set(pairs[name]), name
+    assert graph_counts(scene, limits)["extra"] == int(g.extra_mask.sum()) > 0
+
+
+def test_left_neighbours_are_the_nearest_nodes_of_the_neighbour_lane():
+    scene = chain_scene(fork_scenario())
+    limits = graph_limits(SCENE)
+    pairs = relation_pairs(scene, limits)
+    ctr = 0.5 * (scene.lane_xy[:, :-1] + scene.lane_xy[:, 1:]).reshape(-1, 2)
+    left_u, left_v = pairs["left"]
+    # Every node of a and b (y = 0) has its left neighbour 3.5 m away on l, at the same x.
+    valid = (scene.lane_point_mask[:, :-1] & scene.lane_point_mask[:, 1:]).reshape(-1)
+    on_ab = np.nonzero(valid & np.isclose(ctr[:, 1], 0.0) & (np.abs(ctr[:, 0]) < 60))[0]
+    assert len(on_ab) == 60
+    assert set(on_ab.tolist()) <= set(left_u.tolist())
+    np.testing.assert_allclose(ctr[left_v, 1], 3.5, atol=1e-4)
+    np.testing.assert_allclose(ctr[left_v, 0], ctr[left_u, 0], atol=1e-3)
+    # l's right neighbour is a; beyond a's end the candidates include b and c, the successors.
+    right_u, right_v = pairs["right"]
+    np.testing.assert_allclose(ctr[right_u, 1], 3.5, atol=1e-4)
+    behind = ctr[right_u, 0] < 0
+    assert behind.sum() == 30
+    np.testing.assert_allclose(ctr[right_v[behind], 1], 0.0, atol=1e-4)
+
+
+def test_opposite_neighbour_lanes_are_not_linked():
+    lanes = fork_lanes()
+    lanes["l"] = dataclasses.replace(
+        lanes["l"], centreline_xy=lanes["l"].centreline_xy[::-1].copy()
+    )  # now driving the other way: the headings differ by pi
+    scenario = dataclasses.replace(fork_scenario(), lanes=lanes)
+    pairs = relation_pairs(chain_scene(scenario), graph_limits(SCENE))
+    assert len(pairs["left"][0]) == 0 and len(pairs["right"][0]) == 0
+
+
+def test_graph_errors_name_the_field_to_change():
+    scene = chain_scene(fork_scenario())
+    no_extra = dataclasses.replace(graph_limits(SCENE), extra_edges_per_node=0.0)
+    with pytest.raises(ValueError, match="extra_edges_per_node"):
+        lanegcn_graph(scene, no_extra)
+    with pytest.raises(ValueError, match="SceneConfig.max_lanes=64"):
+        lanegcn_graph(scene, graph_limits(dataclasses.replace(SCENE, max_lanes=64)))
+    assert isinstance(no_extra, GraphLimits)
+
+
+# ----------------------------------------------------------------------------------------------
+# Featurizer, pairs and loss.
+
+
+def test_featurize_keeps_the_last_contiguous_run_of_the_history():
+    scene = chain_scene(fork_scenario())
+    feats = jax.jit(lg.featurize)(scene)
+    f = np.asarray(feats.actor_feats)
+    # The car on l was missing at steps 3..5: steps 0..5 are dropped, step 6 starts the run.
+    gap = int(np.nonzero(~scene.agent_valid[:3].all(-1))[0][0])
+    np.testing.assert_array_equal(f[gap, :, 2], np.arange(NUM_HISTORY) >= 6)
+    np.testing.assert_allclose(f[gap, :7, :2], 0.0)
+    np.testing.assert_allclose(f[gap, 7:, 0], 1.2, atol=1e-4)  # 12 m/s at 10 Hz
+    np.testing.assert_allclose(f[0, 1:, 0], 1.0, atol=1e-4)
+    np.testing.assert_allclose(f[3:], 0.0)  # padded actors
+    np.testing.assert_array_equal(np.asarray(feats.actor_mask), [1, 1, 1, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(np.asarray(feats.actor_ctrs)[:3], scene.agent_xy[:3, -1], atol=1e-6)
+    node_ok = np.asarray(feats.node_mask)
+    vec = np.asarray(feats.node_feats)[node_ok]
+    length = np.linalg.norm(vec, axis=-1)  # segments of at most 2 m (resampled)
+    assert (length > 1.8).all() and (length < 2.0 + 1e-4).all()
+    assert not np.asarray(feats.node_meta).any()
+
+
+def test_radius_pairs_keep_the_nearest_within_the_radius():
+    recv = jnp.array([[0.0, 0.0], [10.0, 0.0], [50.0, 0.0]])
+    send = jnp.array([[1.0, 0.0], [7.0, 0.0], [10.0, 4.0], [0.0, 0.5]])
+    mask_r, mask_s = jnp.array([True, True, True]), jnp.array([True, True, True, False])
+    every = lg.radius_pairs(recv, mask_r, send, mask_s, 7.0, 100)
+    got = {
+        (int(r), int(s))
+        for r, s, v in zip(every.receiver, every.sender, every.valid, strict=True)
+        if v
+    }
+    assert got == {(0, 0), (0, 1), (1, 1), (1, 2)}  # 7 m is inclusive; sender 3 is masked
+    assert int(every.wanted) == 4
+    two = lg.radius_pairs(recv, mask_r, send, mask_s, 7.0, 2)
+    assert {(int(r), int(s)) for r, s in zip(two.receiver, two.sender, strict=True)} == {
+        (0, 0),
+        (1, 1),
+    }
+    assert int(two.wanted) == 4
+
+
+def reference_loss(reg, cls, gt, has, cfg):
+    """The official PredLoss with explicit loops (numpy)."""
+    cls_sum = cls_n = reg_sum = reg_n = 0.0
+    for a in range(reg.shape[0]):
+        valid = np.nonzero(has[a])[0]
+        if len(valid) == 0 or valid[-1] == 0:
+            continue
+        last = valid[-1]
+        dist = np.linalg.norm(reg[a, :, last] - gt[a, last], axis=-1)
+        best = int(np.argmin(dist))
+        if dist[best] < cfg.cls_threshold_m:
+            for k in range(reg.shape[1]):
+                margin = cls[a, best] - cls[a, k]
+                if dist[k] - dist[best] > cfg.cls_ignore_m and margin < cfg.margin:
+                    cls_sum += cfg.margin - margin
+                    cls_n += 1
+        diff = np.abs(reg[a, best, valid] - gt[a, valid])
+        reg_sum += np.where(diff < 1, 0.5 * diff**2, diff - 0.5).sum()
+        reg_n += len(valid)
+    return cls_sum / (cls_n + 1e-10) + reg_sum / (reg_n + 1e-10)
+
+
+def test_loss_matches_the_official_definition():
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(5, 30, 2)) * 3
+    reg = (
+        gt[:, None] + rng.normal(size=(5, 6, 30, 2)) * np.array([0.3, 1, 2, 3, 4, 5])[:, None, None]
+    )
+    cls = rng.normal(size=(5, 6)) * 0.1
+    has = np.ones((5, 30), bool)
+    has[1, 20:] = False  # last valid step 19
+    has[2] = False  # no future
+    has[3, 1:] = False  # valid only at t = 0: dropped, as in the official code
+    terms = lg.lanegcn_loss_terms(
+        jnp.asarray(reg),
+        jnp.asarray(cls),
+        jnp.asarray(gt),
+        jnp.asarray(has),
+        jnp.ones(5, bool),
+        TINY,
+    )
+    got = float(lg.pooled_loss(terms, TINY))
+    assert got == pytest.approx(reference_loss(reg, cls, gt, has, TINY), rel=1e-5)
+    assert float(terms["reg_count"]) == 30 + 20 + 30
+    assert float(terms["cls_count"]) > 0
+
+
+# ----------------------------------------------------------------------------------------------
+# The model on scenes.
+
+
+def test_forward_and_backward_under_jit_and_vmap(model, scenes, batched):
+    apply, loss_grad = batched
+    graphs = [model.graph_fn(s) for s in scenes]
+    batch, graph_batch = stack_scenes(scenes), stack_scenes(graphs)
+    params = model.init(jax.random.key(0), scenes[0], graphs[0])
+    pred = apply(params, batch, graph_batch)
+    assert pred.trajectories.shape == (2, 6, NUM_FUTURE, 2)
+    np.testing.assert_allclose(np.asarray(pred.probabilities).sum(-1), 1.0, rtol=1e-5)
+    assert np.asarray(pred.mode_mask).all()
+    probs = np.asarray(pred.probabilities)
+    assert (np.diff(probs, axis=-1) <= 1e-7).all()  # sorted by score
+    (loss, aux), grads = loss_grad(params, batch, graph_batch)
+    assert np.isfinite(float(loss)) and float(loss) > 0
+    leaves = jax.tree_util.tree_leaves(grads)
+    assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
+    # Every layer below PredNet learns; in PredNet only the best modes' heads do, and the
+    # scoring only once a mode is within cls_threshold_m = 2 m, as in the official loss.
+    for path, g in jax.tree_util.tree_flatten_with_path(grads)[0]:
+        if jax.tree_util.keystr(path).startswith("['pred_net']"):
+            continue
+        assert float(jnp.abs(g).sum()) > 0, jax.tree_util.keystr(path)
+    # Three actors per scene have futures: all are supervised.
+    np.testing.assert_array_equal(np.asarray(aux["reg_count"]), [90.0, 90.0])
+    np.testing.assert_array_equal(np.asarray(aux["pairs_dropped"]), 0.0)
+
+
+def test_a_scene_and_its_frenet_version_run_through_the_same_functions(model, scenes, batched):
+    """The frame-agnostic rule: one featurizer and one graph for both frames."""
+    apply, loss_grad = batched
+    scene = scenes[0]
+    lines = find_centrelines(scene)
+    frenet = jax.jit(scene_to_frenet)(scene, lines.xy[0], lines.point_mask[0])
+    frenet = jax.tree_util.tree_map(np.asarray, frenet)
+    graph = model.graph_fn(scene)  # topology: once per scene, reused in every frame
+    batch, graphs = stack_scenes([scene, frenet]), stack_scenes([graph, graph])
+    params = model.init(jax.random.key(1), scene, graph)
+    pred = apply(params, batch, graphs)
+    (_, aux), _ = loss_grad(params, batch, graphs)
+    assert np.isfinite(np.asarray(pred.trajectories)).all()
+    assert np.isfinite(np.asarray(aux["loss"])).all()
+    # The featurizer read the Frenet positions (s, d), whatever they mean to the caller.
+    feats = jax.jit(lg.featurize)(frenet)
+    np.testing.assert_allclose(np.asarray(feats.actor_ctrs)[:3], frenet.agent_xy[:3, -1])
+    assert not np.allclose(np.asarray(pred.trajectories[0]), np.asarray(pred.trajectories[1]))
+
+
+def test_padding_does_not_change_the_prediction(model, scenes, batched):
+    apply, _ = batched
+    wide_config = dataclasses.replace(SCENE, max_agents=16, max_lanes=48)
+    wide_model = lg.lanegcn_model("tiny", wide_config)
+    wide = [build_scene(fork_scenario(shift), wide_config) for shift in (0.0, 2.0)]
+    assert int(scenes[0].lane_mask.sum()) == int(wide[0].lane_mask.sum()) < SCENE.max_lanes
+    params = model.init(jax.random.key(2), scenes[0], None)
+    narrow_graphs = stack_scenes([model.graph_fn(s) for s in scenes])
+    pred_narrow = apply(params, stack_scenes(scenes), narrow_graphs)
+    wide_apply = jax.vmap(wide_model.apply, in_axes=(None, 0, 0))
+    wide_graphs = stack_scenes([wide_model.graph_fn(s) for s in wide])
+    pred_wide = jax.jit(wide_apply)(params, stack_scenes(wide), wide_graphs)
+    np.testing.assert_allclose(pred_narrow.trajectories, pred_wide.trajectories, atol=1e-4)
+    np.testing.assert_allclose(pred_narrow.probabilities, pred_wide.probabilities, atol=1e-5)
+
+
+def test_loss_decreases_when_overfitting_two_scenes(model, scenes, batched):
+    _, loss_grad = batched  # compiled once for the module; the loop stays in Python
+    graphs = [model.graph_fn(s) for s in scenes]
+    batch, graph_batch = stack_scenes(scenes), stack_scenes(graphs)
+    params = model.init(jax.random.key(3), scenes[0], graphs[0])
+    opt = optax.adam(3e-3)
+    state = opt.init(params)
+
+    @jax.jit
+    def update(params, state, grads):
+        updates, state = opt.update(grads, state, params)
+        return optax.apply_updates(params, updates), state
+
+    losses = []
+    for _ in range(300):
+        (loss, _), grads = loss_grad(params, batch, graph_batch)
+        params, state = update(params, state, grads)
+        losses.append(float(loss))
+    losses = np.asarray(losses)
+    assert np.isfinite(losses).all()
+    assert losses[-10:].mean() < 0.2 * losses[:10].mean()
+
+
+def test_sumo_scenes_fit_the_budgets_and_run(model, batched):
+    """Real scenes from the embedded SUMO dataset, when it has been generated: their graphs fit
+    the budgets of the recommended SceneConfig, and the model runs on them (cropped to the test
+    shapes, to reuse the compiled functions)."""
+    from sdwrap.data import sumo
+
+    try:
+        scenarios = list(
+            itertools.islice(sumo.iter_split("val", generate_missing=False), 0, 200, 100)
+        )
+    except FileNotFoundError:
+        pytest.skip("the SUMO dataset is not generated (python -m sdwrap.data.sumo)")
+    recommended = SceneConfig(max_agents=32, max_lanes=128, crop_radius_m=100.0)
+    limits = graph_limits(recommended)
+    for scenario in scenarios:
+        lanegcn_graph(build_scene(scenario, recommended), limits)  # raises if over budget
+    _, loss_grad = batched
+    scenes = [build_scene(s, SCENE) for s in scenarios]
+    graphs = stack_scenes([model.graph_fn(s) for s in scenes])
+    params = model.init(jax.random.key(4), scenes[0], None)
+    (loss, aux), grads = loss_grad(params, stack_scenes(scenes), graphs)
+    assert np.isfinite(float(loss)) and float(aux["pairs_dropped"].sum()) == 0
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
