@@ -30,7 +30,7 @@ from absl import app, flags
 from sdwrap import aggregate, frenet
 from sdwrap.centrelines import find_centrelines
 from sdwrap.data import sumo
-from sdwrap.models.constant_acceleration import constant_acceleration
+from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.scene import build_scene, to_device
 from sdwrap.wrapper import Candidates, predict_in_frame, usable_centrelines, wrap_predict
 
@@ -83,7 +83,7 @@ def _learned(name: str, scene):
 
 def _predictor(name: str, scene):
     if name == "ca_sd":
-        return constant_acceleration
+        return lambda scene: constant_acceleration(scene, ALONG_CENTRELINE)
     return _learned(name, scene)
 
 

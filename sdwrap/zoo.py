@@ -13,7 +13,7 @@ from pathlib import Path
 from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
 from sdwrap.models.base import Model
-from sdwrap.models.constant_acceleration import constant_acceleration
+from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.training import TrainConfig, restore_params
 from sdwrap.training.tasks import lane_scorer_task, model_input, predictor_task
 
@@ -118,7 +118,9 @@ def entry(
     if name == "ca":
         return Entry(DISPLAY[name], lambda scene, graph: constant_acceleration(scene), False)
     if name == "ca_sd":
-        return Entry(DISPLAY[name], lambda scene, graph: constant_acceleration(scene), True)
+        return Entry(
+            DISPLAY[name], lambda scene, graph: constant_acceleration(scene, ALONG_CENTRELINE), True
+        )
     family, frame, history = split_name(name)
     net = model(family, config)
     params = restore_params(task(name, config), reader, run_dir(name, runs),

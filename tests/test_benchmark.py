@@ -13,12 +13,14 @@ from roads import AV2_SAMPLE
 
 from sdwrap import attack, benchmark, metrics
 from sdwrap.data.shards import ShardReader
-from sdwrap.models.constant_acceleration import constant_acceleration
+from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.training.data import epoch_batches
 
 ROOT = Path(__file__).resolve().parents[1]
 CA = benchmark.Entry("CA", lambda scene, graph: constant_acceleration(scene), False)
-CA_SD = benchmark.Entry("CA-SD", lambda scene, graph: constant_acceleration(scene), True)
+CA_SD = benchmark.Entry(
+    "CA-SD", lambda scene, graph: constant_acceleration(scene, ALONG_CENTRELINE), True
+)
 
 
 @pytest.fixture(scope="module")

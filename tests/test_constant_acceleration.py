@@ -125,3 +125,20 @@ def test_ca_sd_gradients_through_the_wrapper_are_finite():
 
     grad = jax.jit(jax.grad(loss))(scene.agent_xy)
     assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_ca_sd_follows_the_centreline_with_its_lateral_offset_kept():
+    """A TV 1 m left of its lane centre and heading 5 degrees off it: along the centreline,
+    every CA-SD mode keeps d = 1 m instead of drifting with the heading error."""
+    lanes = graph(A=(line((-60, 0), (200, 0)), ()))
+    heading = math.radians(5)
+    back = 10.0 * 0.1 * np.arange(19, -1, -1)
+    history = np.stack([-back * math.cos(heading), 1.0 - back * math.sin(heading)], -1)
+    scene = ca_scene(lanes, lane_area(lanes), history_xy=history)
+    lines = find_centrelines(scene)
+    pred = constant_acceleration_sd(scene, lines.xy, lines.point_mask, lines.mask)
+    kept = np.asarray(pred.trajectories)[np.asarray(pred.mode_mask)]
+    from sdwrap.frenet import to_frenet
+
+    d = jax.vmap(lambda t: to_frenet(t, lines.xy[0], lines.point_mask[0]))(jnp.asarray(kept))
+    np.testing.assert_allclose(d[..., 1], 1.0, atol=0.15)

@@ -13,6 +13,15 @@ Estimates from the TV history: speed and heading from the mean velocity over the
 the last and the previous `velocity_steps` window. A mode whose speed would turn negative stops
 (it does not drive backwards). All modes get equal probability; the a_t mode is first, so that
 top-1 metrics (MR1) use the current acceleration.
+
+Direction (`ConstantAccelerationConfig.direction`): "velocity" drives along the heading of the
+mean velocity (CA, the best Cartesian estimate); "frame_x" along the x axis of the frame the
+scene is in, from the TV's current position. In the TV frame that is the TV's recorded heading;
+in a Frenet frame it is along the centreline with the lateral offset d kept, which is what
+CA-SD means ("the same accelerations along each centreline"). Measured on 500 SUMO val scenes:
+CA with "velocity" has minADE 2.95 m, ORP 40.2% (with "frame_x" 3.28 m, 51.4%: the recorded
+heading is noisier); CA-SD with "frame_x" 0.90 m, 0.1% (with "velocity" 1.13 m, 7.5%: the noise
+of the relative heading becomes a lateral drift off the lane).
 """
 
 from __future__ import annotations
@@ -32,6 +41,15 @@ class ConstantAccelerationConfig:
     dt_s: float = 0.1
     velocity_steps: int = 5
     max_abs_current_acceleration_mps2: float = 6.0
+    direction: str = "velocity"
+
+    def __post_init__(self):
+        if self.direction not in ("velocity", "frame_x"):
+            raise ValueError(f"direction {self.direction!r}: expected 'velocity' or 'frame_x'")
+
+
+# CA-SD: the six accelerations along each centreline.
+ALONG_CENTRELINE = ConstantAccelerationConfig(direction="frame_x")
 
 
 def _window_mean(x, valid, stop, length):
@@ -72,6 +90,8 @@ def constant_acceleration(
     scene: one scene (no batch axis) in any frame; vmap for batches.
     """
     speed, heading, a_t = current_motion(scene, config)
+    if config.direction == "frame_x":
+        heading = jnp.zeros_like(heading)
     accel = jnp.concatenate([a_t[None], jnp.asarray(config.accelerations_mps2, speed.dtype)])
     t = (jnp.arange(config.num_future) + 1) * config.dt_s
     # Shape: (K, Tf). Braking modes stop at zero speed instead of reversing.
@@ -93,7 +113,7 @@ def constant_acceleration_sd(
     centrelines_xy,
     centrelines_point_mask,
     centrelines_mask,
-    config: ConstantAccelerationConfig = ConstantAccelerationConfig(),
+    config: ConstantAccelerationConfig = ALONG_CENTRELINE,
 ) -> Prediction:
     """CA-SD: CA in the Frenet frame of every centreline, mapped back: (N * K) modes.
 
