@@ -32,7 +32,9 @@ from sdwrap.training import train
 from sdwrap.training.data import epoch_batches, prepared_shards
 
 FLAGS = flags.FLAGS
-flags.DEFINE_list("models", ["ca", "ca_sd"], "rows: ca, ca_sd (learned models as they land)")
+flags.DEFINE_list(
+    "models", ["ca", "ca_sd"], "rows: ca, ca_sd and trained models (mpp, mpp_sd, mpp_do, mpp_nh)"
+)
 flags.DEFINE_enum("table", "all", ["main", "ablation", "all"], "which tables")
 flags.DEFINE_string("data", "sumo:", "SOURCE:PATH to evaluate on (default: embedded SUMO)")
 flags.DEFINE_string("split", "val", "split of the embedded SUMO data")

@@ -19,12 +19,12 @@ from pathlib import Path
 
 from absl import app, flags
 
-from sdwrap import zoo
+from sdwrap import benchmark, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.evaluate import BASELINES, evaluate_baseline
 from sdwrap.training import train
-from sdwrap.training.data import prepared_shards
+from sdwrap.training.data import epoch_batches, prepared_shards
 
 FLAGS = flags.FLAGS
 _SHARED_AV2 = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2" / "motion_forecasting"
@@ -62,6 +62,12 @@ flags.DEFINE_string("workdir", "", "checkpoints and logs (default: runs/<model>)
 flags.DEFINE_bool("resume", False, "continue the run in --workdir from its newest checkpoint")
 flags.DEFINE_integer("max_steps", 0, "stop after this many training steps in total (0: all)")
 flags.DEFINE_bool("progress", True, "progress bars")
+flags.DEFINE_integer(
+    "report_scenes",
+    64,
+    "after training a predictor, evaluate it on this many val scenes, "
+    "original and perturbed, beside its Cartesian counterpart or CA (0: skip)",
+)
 
 
 def load(data: str):
@@ -89,7 +95,29 @@ def train_learned(name: str) -> dict[str, float]:
     task = zoo.task(name, FLAGS.config, prior=prior)
     out = train(task, train_reader, val_reader, config, workdir, resume=FLAGS.resume)
     print(f"\ntrained {name}: step {out['step']} (epoch {out['epoch']}), checkpoints in {workdir}")
+    if name != "lane_scorer" and FLAGS.report_scenes:
+        perturbed_report(name, workdir, val_reader, prior)
     return out["val"]
+
+
+def perturbed_report(name: str, workdir, reader: ShardReader, prior) -> None:
+    """Original and scene-attack metrics of the trained model on the first `--report_scenes`
+    val scenes, beside its Cartesian counterpart if that is trained, else beside CA."""
+    family, frame, _ = zoo.split_name(name)
+    rivals = [family] if name != family and zoo.trained(family) else ["ca"]
+    entries = [zoo.entry(name, reader, config=FLAGS.config, workdir=workdir)]
+    entries += [zoo.entry(r, reader, config=FLAGS.config) for r in rivals]
+    count = min(FLAGS.report_scenes, len(reader))
+    size = min(16, count)
+    batches = epoch_batches(reader, size, shuffle=False, pad_remainder=True)
+    batches = itertools.islice(batches, -(-count // size))
+    results = benchmark.run(
+        entries, batches, variants=("gs",), prior=prior, progress=FLAGS.progress, total=count
+    )
+    print(f"\n## {results.num_scenes} val scenes, original (K-hat = 6; SD models with GS)")
+    print(benchmark.markdown(*benchmark.table_original(results)))
+    print("\n## Perturbed (worst case per scene over the 18 powers)")
+    print(benchmark.markdown(*benchmark.table_attacks(results)))
 
 
 def main(argv):

@@ -112,9 +112,14 @@ def trained(name: str, runs: str | Path = DEFAULT_RUNS) -> bool:
 
 
 def entry(
-    name: str, reader: ShardReader, runs: str | Path = DEFAULT_RUNS, config: str = "small"
+    name: str,
+    reader: ShardReader,
+    runs: str | Path = DEFAULT_RUNS,
+    config: str = "small",
+    workdir: str | Path | None = None,
 ) -> Entry:
-    """The benchmark `Entry` of a named model (learned ones from their newest checkpoint)."""
+    """The benchmark `Entry` of a named model (learned ones from the newest checkpoint in
+    `workdir`, by default `<runs>/<name>`)."""
     if name == "ca":
         return Entry(DISPLAY[name], lambda scene, graph: constant_acceleration(scene), False)
     if name == "ca_sd":
@@ -123,10 +128,10 @@ def entry(
         )
     family, frame, history = split_name(name)
     net = model(family, config)
-    params = restore_params(task(name, config), reader, run_dir(name, runs),
-                            train_config(name, config))  # fmt: skip
+    workdir = Path(workdir) if workdir else run_dir(name, runs)
+    params = restore_params(task(name, config), reader, workdir, train_config(name, config))
     if params is None:
-        raise FileNotFoundError(f"{name} has no checkpoint in {run_dir(name, runs)}; train it")
+        raise FileNotFoundError(f"{name} has no checkpoint in {workdir}; train it")
 
     def predict(scene, graph):
         return net.apply(params, model_input(scene, history), graph)
