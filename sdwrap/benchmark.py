@@ -36,6 +36,7 @@ from sdwrap import aggregate, attack, metrics
 from sdwrap.centrelines import CentrelineConfig, Centrelines, find_centrelines, training_centreline
 from sdwrap.models.base import no_graph
 from sdwrap.scene import Prediction, Scene
+from sdwrap.training.data import stack_graphs
 from sdwrap.wrapper import wrap_predict
 
 ORIGINAL = "original"
@@ -60,7 +61,7 @@ class Entry:
 Prior = Callable[[Scene, Centrelines], jax.Array]
 
 
-def _predictions(entry: Entry, variants, prior: Prior | None, scene, lines, graph):
+def predictions(entry: Entry, variants, prior: Prior | None, scene, lines, graph):
     """{variant: Prediction} of one entry on one scene."""
     if not entry.wrapped:
         return {CARTESIAN: entry.predict(scene, graph)}
@@ -83,7 +84,7 @@ def make_original_step(entry: Entry, variants, prior: Prior | None):
     """Jitted (scenes (B), lines (B), graphs (B)) -> {variant: {metric: (B,)}}."""
 
     def one(scene, lines, graph):
-        preds = _predictions(entry, variants, prior, scene, lines, graph)
+        preds = predictions(entry, variants, prior, scene, lines, graph)
         return {v: metrics.prediction_metrics(p, scene) for v, p in preds.items()}
 
     return jax.jit(jax.vmap(one))
@@ -96,7 +97,7 @@ def make_attack_step(entry: Entry, variants, prior: Prior | None):
     The attack is an argument, not a constant, so one compilation serves all three."""
 
     def one(scene, lines, graph, kind, power, edges, edge_mask):
-        preds = _predictions(entry, variants, prior, scene, lines, graph)
+        preds = predictions(entry, variants, prior, scene, lines, graph)
         out = {}
         for v, p in preds.items():
             # Off-road is checked on the original map below, not on the perturbed edges.
@@ -247,8 +248,7 @@ def _flatten_powers(x) -> np.ndarray:
 def _graphs(entry: Entry, scenes, b: int):
     if entry.graph_fn is no_graph:
         return None
-    per_scene = [entry.graph_fn(s) for s in _unstack(jax.tree.map(np.asarray, scenes), b)]
-    return jax.tree.map(lambda *x: np.stack(x), *per_scene)
+    return stack_graphs([entry.graph_fn(s) for s in _unstack(jax.tree.map(np.asarray, scenes), b)])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sdwrap import attack  # noqa: E402
-from sdwrap.benchmark import _predictions  # noqa: E402
+from sdwrap.benchmark import predictions  # noqa: E402
 from sdwrap.centrelines import find_centrelines  # noqa: E402
 from sdwrap.data.show import draw_scene  # noqa: E402
 
@@ -65,7 +65,7 @@ def qualitative_figure(example, entries, prior, path: str | Path, power: int = 5
         for row, entry in zip(axes, entries, strict=True):
             predict = jax.jit(
                 lambda scene, lines, graph, entry=entry: next(
-                    iter(_predictions(entry, ("gs",), prior, scene, lines, graph).values())
+                    iter(predictions(entry, ("gs",), prior, scene, lines, graph).values())
                 )
             )
             for ax, (title, scene, lines) in zip(row, versions, strict=True):

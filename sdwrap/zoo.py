@@ -95,20 +95,21 @@ def task(name: str, config: str = "small", prior: Prior | None = None):
                           name=name)  # fmt: skip
 
 
+def trained(name: str, runs: str | Path = DEFAULT_RUNS) -> bool:
+    return (run_dir(name, runs) / "checkpoints").exists()
+
+
 def lane_scorer_prior(reader: ShardReader, runs: str | Path = DEFAULT_RUNS) -> Prior | None:
     """p(C) from the lane scorer's newest good checkpoint; None if it has not been trained."""
-    workdir = run_dir("lane_scorer", runs)
-    if not (workdir / "checkpoints").exists():
+    if not trained("lane_scorer", runs):
         return None
     task_, model = lane_scorer_task()
-    params = restore_params(task_, reader, workdir, train_config("lane_scorer"))
+    params = restore_params(
+        task_, reader, run_dir("lane_scorer", runs), train_config("lane_scorer")
+    )
     if params is None:
         return None
     return lambda scene, lines: model.prior(params, scene, lines)
-
-
-def trained(name: str, runs: str | Path = DEFAULT_RUNS) -> bool:
-    return (run_dir(name, runs) / "checkpoints").exists()
 
 
 def entry(

@@ -6,6 +6,7 @@ import tempfile
 
 import jax
 import pytest
+from roads import TINY_SUMO
 
 from sdwrap.data import shards, sumo
 
@@ -14,18 +15,6 @@ from sdwrap.data import shards, sumo
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="sdwrap-jax-cache-"))
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-TINY_SUMO = sumo.SumoConfig(
-    seed=3,
-    num_train=60,
-    num_val=20,
-    num_test=20,
-    scenarios_per_network=40,
-    network_kinds=("grid", "intersection"),
-    network_weights=(0.5, 0.5),
-    warmup_s=20.0,
-    sim_duration_s=60.0,
-)
 
 
 @pytest.fixture(scope="session")

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
+from sdwrap.data import sumo
 from sdwrap.scene import AgentType, Lane, Scenario
 
 SPEED_MPS = 10.0
@@ -93,3 +94,17 @@ def lane_area(lanes, width_m: float = 3.5) -> shapely.Geometry:
     return shapely.unary_union(
         [shapely.LineString(lane.centreline_xy).buffer(width_m / 2) for lane in lanes.values()]
     )
+
+
+# A SUMO dataset small enough to generate in seconds (tests/conftest.py, tests/test_sumo.py).
+TINY_SUMO = sumo.SumoConfig(
+    seed=3,
+    num_train=60,
+    num_val=20,
+    num_test=20,
+    scenarios_per_network=40,
+    network_kinds=("grid", "intersection"),
+    network_weights=(0.5, 0.5),
+    warmup_s=20.0,
+    sim_duration_s=60.0,
+)

@@ -21,22 +21,13 @@ import time
 import numpy as np
 import pytest
 import shapely
+from roads import TINY_SUMO
 
 from sdwrap.centrelines import find_centrelines
 from sdwrap.data import sumo, sumo_networks
 from sdwrap.scene import AgentType, build_scene
 
-TINY = sumo.SumoConfig(
-    seed=3,
-    num_train=60,
-    num_val=20,
-    num_test=20,
-    scenarios_per_network=40,
-    network_kinds=("grid", "intersection"),
-    network_weights=(0.5, 0.5),
-    warmup_s=20.0,
-    sim_duration_s=60.0,
-)
+TINY = TINY_SUMO
 TH, TF = TINY.num_history, TINY.num_future
 
 

@@ -106,9 +106,7 @@ class LaneScorerModel:
     def prior(self, params, scene: Scene, centrelines: Centrelines) -> jax.Array:
         logits = self.logits(params, scene, centrelines)
         valid = jnp.isfinite(logits)
-        safe = jnp.where(valid, logits, 0.0)
-        p = jnp.where(valid, jnp.exp(safe - jnp.max(jnp.where(valid, safe, -1e30))), 0.0)
-        return p / jnp.maximum(jnp.sum(p), 1e-30)
+        return jnp.where(valid, jax.nn.softmax(jnp.where(valid, logits, -1e30)), 0.0)
 
     def loss(self, params, scene: Scene, centrelines: Centrelines):
         logits = self.logits(params, scene, centrelines)

@@ -90,7 +90,8 @@ def prepared_shards(
     return directory
 
 
-def _stack_graphs(graphs: list) -> Any:
+def stack_graphs(graphs: list) -> Any:
+    """One scene's graphs stacked into a batch (None for models without a graph)."""
     if all(g is None for g in graphs):
         return None
     return jax.tree.map(lambda *x: np.stack(x), *graphs)
@@ -106,7 +107,7 @@ class _BatchWithGraph:
         batch = shards.stack_records(records)
         graph = None
         if self.graph_fn is not no_graph:
-            graph = _stack_graphs([self.graph_fn(r.example.scene) for r in records])
+            graph = stack_graphs([self.graph_fn(r.example.scene) for r in records])
         return ModelBatch(batch.example, graph)
 
 

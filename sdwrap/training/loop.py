@@ -34,7 +34,7 @@ from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 from sdwrap import metrics
-from sdwrap.data.shards import Example, ShardReader
+from sdwrap.data.shards import ShardReader
 from sdwrap.models.base import no_graph
 from sdwrap.training.checkpoint import Checkpoints
 from sdwrap.training.data import ModelBatch, batches_per_epoch, epoch_batches
@@ -144,9 +144,8 @@ def _mesh():
     return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
 
 
-def make_evaluator(task: Task, mesh=None):
+def make_evaluator(task: Task):
     """A jitted (params, ModelBatch) -> dict of (B,) per-example metrics."""
-    mesh = mesh or _mesh()
 
     @jax.jit
     def evaluate(params, batch: ModelBatch):
@@ -276,7 +275,16 @@ def train(
         params = optax.apply_updates(state["params"], updates)
         return {"params": params, "opt_state": opt_state}, {"loss": loss, **aux}
 
-    evaluator = make_evaluator(task, mesh)
+    evaluator = make_evaluator(task)
+
+    def validate(epoch: int) -> dict[str, float]:
+        summary = evaluate_task(
+            task, state["params"], val_reader,
+            batch_size=config.eval_batch_size or config.batch_size,
+            max_scenes=config.max_eval_scenes, evaluator=evaluator,
+        )  # fmt: skip
+        log.write(step, epoch, "val", summary)
+        return summary
 
     def save(at_step: int) -> None:
         meta = {"step": at_step, "steps_per_epoch": steps_per_epoch, "task": task.name}
@@ -316,20 +324,12 @@ def train(
             bar.update(1)
             if step % config.checkpoint_every == 0:
                 save(step)
-            if step >= total_steps or step % steps_per_epoch == 0:
+            if step >= total_steps:
                 break
         if step % steps_per_epoch == 0 or step >= total_steps:
             save(step)
             if val_reader is not None and step % steps_per_epoch == 0:
-                val_summary = evaluate_task(
-                    task,
-                    state["params"],
-                    val_reader,
-                    batch_size=config.eval_batch_size or config.batch_size,
-                    max_scenes=config.max_eval_scenes,
-                    evaluator=evaluator,
-                )
-                log.write(step, epoch, "val", val_summary)
+                val_summary = validate(epoch)
                 tqdm.write(
                     f"epoch {epoch + 1}: "
                     + ", ".join(f"{k} {v:.3f}" for k, v in val_summary.items() if k[0] != "n")
@@ -338,12 +338,7 @@ def train(
     checkpoints.close()
     if val_reader is not None and not val_summary:
         # Stopped inside an epoch (max_steps) or resumed at the end: still report val.
-        val_summary = evaluate_task(
-            task, state["params"], val_reader,
-            batch_size=config.eval_batch_size or config.batch_size,
-            max_scenes=config.max_eval_scenes, evaluator=evaluator,
-        )  # fmt: skip
-        log.write(step, step // steps_per_epoch, "val", val_summary)
+        val_summary = validate(step // steps_per_epoch)
     return {
         "params": jax.device_get(state["params"]),
         "step": step,
@@ -369,7 +364,6 @@ def restore_params(task: Task, reader: ShardReader, workdir: str | Path, config:
 
 
 __all__ = [
-    "Example",
     "MetricsLog",
     "Task",
     "TrainConfig",

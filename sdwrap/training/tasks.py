@@ -34,18 +34,15 @@ def lane_scorer_task(config: LaneScorerConfig = LaneScorerConfig(), history_step
         del graph
         scene, lines = example.scene, example.centrelines
         target = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
-        picked = jnp.argmax(model.logits(params, scene, lines))
+        picked = jnp.argmax(model.logits(params, scene, lines)) == target
+        aligned = heading_baseline(scene, lines) == target
         several = jnp.sum(lines.mask) > 1
         return {
-            "top1_accuracy": (picked == target).astype(jnp.float32),
-            "heading_baseline_accuracy": (heading_baseline(scene, lines) == target).astype(
-                jnp.float32
-            ),
+            "top1_accuracy": picked.astype(jnp.float32),
+            "heading_baseline_accuracy": aligned.astype(jnp.float32),
             # The accuracies where there is a choice at all.
-            "top1_accuracy_multi": jnp.where(several, picked == target, jnp.nan),
-            "heading_baseline_accuracy_multi": jnp.where(
-                several, heading_baseline(scene, lines) == target, jnp.nan
-            ),
+            "top1_accuracy_multi": jnp.where(several, picked, jnp.nan),
+            "heading_baseline_accuracy_multi": jnp.where(several, aligned, jnp.nan),
             "num_centrelines": jnp.sum(lines.mask).astype(jnp.float32),
         }
 
