@@ -1,7 +1,12 @@
 """The paper's tables on original and scene-attack-perturbed scenes.
 
-    python benchmarks/scene_attack.py [--models=ca,ca_sd] [--table=main|ablation|all]
+    python benchmarks/scene_attack.py [--models=ca,ca_sd,lanegcn,...] [--table=main|ablation|all]
         [--data=sumo:] [--split=val] [--max_scenes=N] [--quick] [--output_dir=DIR]
+
+The default rows are all of the paper's: CA, CA-SD and LaneGCN / MultiPath++ with their SD, DO
+and NH variants. A learned row comes from the newest checkpoint in `<runs>/<name>`; one with no
+checkpoint is trained first with its default budget on the embedded SUMO train split
+(`--train_missing`, about 15-30 min per model on 2 cores), or skipped with `--quick`.
 
 Table I: original scenes, minADE / minFDE / ORP / MR1 / MIED, for K-hat = 6 (Cartesian models
 and the SD models with greedy sampling, GS) and K-hat = N * 6 (SD, every candidate). Table II:
@@ -28,12 +33,13 @@ from absl import app, flags
 
 from sdwrap import benchmark, zoo
 from sdwrap.data.shards import ShardReader
-from sdwrap.training import train
 from sdwrap.training.data import epoch_batches, prepared_shards
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list(
-    "models", ["ca", "ca_sd"], "rows: ca, ca_sd and trained models (mpp, mpp_sd, mpp_do, mpp_nh)"
+    "models",
+    list(zoo.BASELINES + zoo.PREDICTORS),
+    f"rows, from {', '.join(zoo.BASELINES + zoo.PREDICTORS)}",
 )
 flags.DEFINE_enum("table", "all", ["main", "ablation", "all"], "which tables")
 flags.DEFINE_string("data", "sumo:", "SOURCE:PATH to evaluate on (default: embedded SUMO)")
@@ -42,28 +48,34 @@ flags.DEFINE_integer("max_scenes", 0, "evaluate at most this many scenes (0: all
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch (x 18 powers per attack)")
 flags.DEFINE_integer("workers", 2, "processes for the centreline search on perturbed maps")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
-flags.DEFINE_bool("train_missing", True, "train the lane scorer first if it has no checkpoint")
-flags.DEFINE_bool("quick", False, "4 scenes, no training: a smoke test of the whole pipeline")
+flags.DEFINE_bool(
+    "train_missing", True, "train the lane scorer and any requested model that has no checkpoint"
+)
+flags.DEFINE_bool(
+    "quick", False, "4 scenes, no training (untrained rows skipped): a smoke test of the pipeline"
+)
 flags.DEFINE_string("output_dir", "results/scene_attack", "tables, CSV, JSON and figures")
 flags.DEFINE_bool("figures", True, "draw the figures")
 flags.DEFINE_bool("progress", True, "progress bars")
 
 
-def _lane_prior(reader: ShardReader):
-    prior = zoo.lane_scorer_prior(reader, FLAGS.runs)
-    if prior is None and FLAGS.train_missing and not FLAGS.quick:
-        print("no lane scorer checkpoint: training it with its default budget first")
-        train_reader = ShardReader(prepared_shards("sumo:", "train", progress=FLAGS.progress))
-        train(
-            zoo.task("lane_scorer"),
-            train_reader,
-            None,
-            zoo.train_config("lane_scorer", progress=FLAGS.progress),
-            zoo.run_dir("lane_scorer", FLAGS.runs),
-            resume=True,
-        )
-        prior = zoo.lane_scorer_prior(reader, FLAGS.runs)
-    return prior
+def _train(name: str) -> None:
+    print(f"no {name} checkpoint in {zoo.run_dir(name, FLAGS.runs)}: training it first")
+    zoo.train_named(name, runs=FLAGS.runs, resume=True, progress=FLAGS.progress)
+
+
+def _rows(names: list[str], wants_sd: bool) -> list[str]:
+    """The rows to evaluate, after training what is missing (or dropping it with --quick)."""
+    missing = [n for n in names if n in zoo.PREDICTORS and not zoo.trained(n, FLAGS.runs)]
+    if missing and (FLAGS.quick or not FLAGS.train_missing):
+        print(f"skipping untrained rows {', '.join(missing)} (train them or drop --quick)")
+        return [n for n in names if n not in missing]
+    if FLAGS.train_missing and not FLAGS.quick:
+        if wants_sd and not zoo.trained("lane_scorer", FLAGS.runs):
+            _train("lane_scorer")  # the SD predictors validate with its prior
+        for name in missing:
+            _train(name)
+    return names
 
 
 def _write(results: benchmark.Results, tables: str, out: Path) -> None:
@@ -80,15 +92,21 @@ def _write(results: benchmark.Results, tables: str, out: Path) -> None:
 
 def main(argv):
     del argv
+    unknown = [n for n in FLAGS.models if n not in zoo.BASELINES + zoo.PREDICTORS]
+    if unknown:
+        raise app.UsageError(
+            f"--models: unknown {unknown}; choose from {zoo.BASELINES + zoo.PREDICTORS}"
+        )
     source, _, _ = FLAGS.data.partition(":")
     data_dir = prepared_shards(FLAGS.data, FLAGS.split, progress=FLAGS.progress)
     reader = ShardReader(data_dir)
     max_scenes = 4 if FLAGS.quick else FLAGS.max_scenes
     scenes = min(len(reader), max_scenes) if max_scenes else len(reader)
     batch_size = min(FLAGS.batch_size, scenes)
-    entries = [zoo.entry(name, reader, FLAGS.runs) for name in FLAGS.models]
-    wants_sd = any(e.wrapped for e in entries)
-    prior = _lane_prior(reader) if wants_sd else None
+    wants_sd = any(n == "ca_sd" or n.endswith("_sd") for n in FLAGS.models)
+    names = _rows(FLAGS.models, wants_sd)
+    entries = [zoo.entry(name, reader, FLAGS.runs) for name in names]
+    prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None
     variants = ["gs", "up_all"]
     if FLAGS.table in ("ablation", "all"):
         variants += ["privileged", "ls", "km", "up"]

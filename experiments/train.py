@@ -8,7 +8,6 @@ Baselines (ca, ca_sd: constant acceleration, Cartesian and along every centrelin
 evaluated on --split. Learned models train on the train split of --data (preprocessed into
 cached shards on first use) with their paper defaults (`sdwrap.zoo.TRAIN_CONFIGS`), validate
 after every epoch, checkpoint to --workdir and continue an interrupted run with --resume.
-Models not implemented yet are refused with a message rather than run as a stand-in.
 """
 
 from __future__ import annotations
@@ -23,26 +22,14 @@ from sdwrap import benchmark, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.evaluate import BASELINES, evaluate_baseline
-from sdwrap.training import train
-from sdwrap.training.data import epoch_batches, prepared_shards
+from sdwrap.training.data import epoch_batches
 
 FLAGS = flags.FLAGS
 _SHARED_AV2 = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2" / "motion_forecasting"
-PLANNED = (
-    "lanegcn",
-    "lanegcn_sd",
-    "lanegcn_do",
-    "lanegcn_nh",
-    "mpp",
-    "mpp_sd",
-    "mpp_do",
-    "mpp_nh",
-)
-
 flags.DEFINE_enum(
     "model",
     "ca_sd",
-    BASELINES + zoo.LEARNED + tuple(p for p in PLANNED if p not in zoo.LEARNED),
+    BASELINES + zoo.LEARNED,
     "which model to train or evaluate",
 )
 flags.DEFINE_enum("config", "small", ["small", "paper"], "model size and training schedule")
@@ -82,18 +69,21 @@ def load(data: str):
 
 
 def train_learned(name: str) -> dict[str, float]:
-    overrides = {"progress": FLAGS.progress}
+    overrides = {}
     for field in ("epochs", "batch_size", "learning_rate", "max_steps"):
         if getattr(FLAGS, field):
             overrides[field] = getattr(FLAGS, field)
-    config = zoo.train_config(name, FLAGS.config, **overrides)
-    split = {"progress": FLAGS.progress, "max_scenarios": FLAGS.max_scenarios}
-    train_reader = ShardReader(prepared_shards(FLAGS.data, "train", **split))
-    val_reader = ShardReader(prepared_shards(FLAGS.data, "val", **split))
     workdir = FLAGS.workdir or zoo.run_dir(name)
-    prior = None if name == "lane_scorer" else zoo.lane_scorer_prior(val_reader)
-    task = zoo.task(name, FLAGS.config, prior=prior)
-    out = train(task, train_reader, val_reader, config, workdir, resume=FLAGS.resume)
+    out, val_reader, prior = zoo.train_named(
+        name,
+        data=FLAGS.data,
+        config=FLAGS.config,
+        workdir=workdir,
+        resume=FLAGS.resume,
+        max_scenarios=FLAGS.max_scenarios,
+        progress=FLAGS.progress,
+        **overrides,
+    )
     print(f"\ntrained {name}: step {out['step']} (epoch {out['epoch']}), checkpoints in {workdir}")
     if name != "lane_scorer" and FLAGS.report_scenes:
         perturbed_report(name, workdir, val_reader, prior)
@@ -124,16 +114,11 @@ def main(argv):
     del argv
     if FLAGS.model in zoo.LEARNED:
         summary = train_learned(FLAGS.model)
-    elif FLAGS.model in BASELINES:
+    else:
         scenarios = load(FLAGS.data)
         if FLAGS.max_scenarios:
             scenarios = itertools.islice(scenarios, FLAGS.max_scenarios)
         summary = evaluate_baseline(FLAGS.model, scenarios, batch_size=FLAGS.batch_size or 32)
-    else:
-        available = ", ".join(BASELINES + zoo.LEARNED)
-        raise app.UsageError(
-            f"--model={FLAGS.model} is not implemented yet; available: {available}"
-        )
     print(f"\n| metric ({FLAGS.model}, val) | value |\n|---|---|")
     for key, value in summary.items():
         print(f"| {key} | {value:.3f} |")

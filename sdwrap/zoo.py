@@ -14,13 +14,14 @@ from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
 from sdwrap.models.base import Model
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
-from sdwrap.training import TrainConfig, restore_params
+from sdwrap.training import TrainConfig, restore_params, train
+from sdwrap.training.data import prepared_shards
 from sdwrap.training.tasks import lane_scorer_task, model_input, predictor_task
 
 DEFAULT_RUNS = Path("runs")
 BASELINES = ("ca", "ca_sd")
 # A predictor name is <family>[_sd|_do|_nh]: the frame it trains in, or its history option.
-FAMILIES = ("mpp",)
+FAMILIES = ("lanegcn", "mpp")
 VARIANTS = {
     "": ("cartesian", "full"),
     "_sd": ("sd", "full"),
@@ -35,19 +36,35 @@ TRAIN_CONFIGS = {
     "lane_scorer": TrainConfig(epochs=10, batch_size=128, learning_rate=1e-4, checkpoint_every=200),
     # The CPU budget of the `small` config (<= 30 min on 2 cores for the 20k SUMO scenes); the
     # paper's schedule is `PAPER_TRAIN_CONFIGS`, for accelerators.
+    # LaneGCN's official shape (Adam, lr 1e-3 then 1e-4, batch 32) over 3 epochs instead of 36.
+    "lanegcn": TrainConfig(
+        epochs=3, batch_size=32, learning_rate=1e-3, lr_boundaries=(2,), lr_factors=(0.1,),
+        checkpoint_every=200, max_eval_scenes=500,
+    ),
     "mpp": TrainConfig(
         epochs=4, batch_size=32, learning_rate=1e-3, lr_boundaries=(3,), lr_factors=(0.3,),
         grad_clip=0.4, checkpoint_every=200, max_eval_scenes=500,
     ),
 }  # fmt: skip
-# The paper: MultiPath++ 100 epochs, batch 128, lr 1e-4 halved every 20 epochs.
+# The paper: LaneGCN 36 epochs, batch 32, lr 1e-3 then 1e-4 from epoch 32; MultiPath++ 100
+# epochs, batch 128, lr 1e-4 halved every 20 epochs.
 PAPER_TRAIN_CONFIGS = {
+    "lanegcn": TrainConfig(
+        epochs=36, batch_size=32, learning_rate=1e-3, lr_boundaries=(32,), lr_factors=(0.1,),
+        checkpoint_every=1000,
+    ),
     "mpp": TrainConfig(
         epochs=100, batch_size=128, learning_rate=1e-4, lr_boundaries=(20, 40, 60, 80),
         lr_factors=(0.5, 0.25, 0.125, 0.0625), grad_clip=0.4, checkpoint_every=1000,
     ),
 }  # fmt: skip
-DISPLAY = {"ca": "CA", "ca_sd": "CA-SD", "lane_scorer": "lane scorer", "mpp": "MultiPath++"}
+DISPLAY = {
+    "ca": "CA",
+    "ca_sd": "CA-SD",
+    "lane_scorer": "lane scorer",
+    "lanegcn": "LaneGCN",
+    "mpp": "MultiPath++",
+}
 
 
 def split_name(name: str) -> tuple[str, str, str]:
@@ -67,6 +84,10 @@ def display_name(name: str) -> str:
 
 
 def model(family: str, config: str = "small") -> Model:
+    if family == "lanegcn":
+        from sdwrap.models.lanegcn import lanegcn_model
+
+        return lanegcn_model(config)
     if family == "mpp":
         from sdwrap.models.multipath import multipath_model
 
@@ -110,6 +131,36 @@ def lane_scorer_prior(reader: ShardReader, runs: str | Path = DEFAULT_RUNS) -> P
     if params is None:
         return None
     return lambda scene, lines: model.prior(params, scene, lines)
+
+
+def train_named(
+    name: str,
+    *,
+    data: str = "sumo:",
+    runs: str | Path = DEFAULT_RUNS,
+    config: str = "small",
+    workdir: str | Path | None = None,
+    resume: bool = False,
+    max_scenarios: int = 0,
+    progress: bool = True,
+    **overrides,
+):
+    """Train a named model on the train split of `data` with its default budget (`overrides`:
+    TrainConfig fields), validating on the val split; SD predictors validate with the lane
+    scorer's prior when it is trained. Returns (train's output, the val reader, the prior)."""
+    splits = {"progress": progress, "max_scenarios": max_scenarios}
+    train_reader = ShardReader(prepared_shards(data, "train", **splits))
+    val_reader = ShardReader(prepared_shards(data, "val", **splits))
+    prior = None if name == "lane_scorer" else lane_scorer_prior(val_reader, runs)
+    out = train(
+        task(name, config, prior=prior),
+        train_reader,
+        val_reader,
+        train_config(name, config, progress=progress, **overrides),
+        workdir or run_dir(name, runs),
+        resume=resume,
+    )
+    return out, val_reader, prior
 
 
 def entry(

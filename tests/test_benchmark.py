@@ -80,7 +80,8 @@ def test_the_script_on_the_argoverse_2_sample_keeps_ca_sd_on_the_road(tmp_path):
     out = tmp_path / "out"
     done = subprocess.run(
         [sys.executable, "benchmarks/scene_attack.py", "--quick", f"--data=av2:{AV2_SAMPLE}",
-         "--table=main", f"--output_dir={out}", "--progress=false", "--workers=1"],
+         "--models=ca,ca_sd", "--table=main", f"--output_dir={out}", "--progress=false",
+         "--workers=1"],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
         env={**__import__("os").environ, "SDWRAP_CACHE": str(tmp_path / "cache")},
     )  # fmt: skip
@@ -100,3 +101,12 @@ def test_the_script_on_the_argoverse_2_sample_keeps_ca_sd_on_the_road(tmp_path):
     for setting in attack.ATTACKS:
         assert orp("CA", "-", setting) > 0
         assert orp("CA-SD", "gs", setting) <= 0.1 * orp("CA", "-", setting)
+
+
+def test_the_script_names_the_rows_it_offers_on_a_typo():
+    done = subprocess.run(
+        [sys.executable, "benchmarks/scene_attack.py", "--models=ca,lanegcn_xx"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode != 0
+    assert "lanegcn_xx" in done.stderr and "lanegcn_sd" in done.stderr and "mpp_nh" in done.stderr

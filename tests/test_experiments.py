@@ -32,7 +32,9 @@ def test_train_entry_point_evaluates_ca_sd_and_writes_a_report(tmp_path):
     assert "| orp_pct |" in done.stdout
 
 
-def test_train_entry_point_refuses_models_that_have_not_landed():
-    done = run("experiments/train.py", "--model=lanegcn")
+def test_train_entry_point_offers_every_model_and_names_them_on_a_typo():
+    done = run("experiments/train.py", "--model=lanegcn_xx")
     assert done.returncode != 0
-    assert "not implemented yet" in done.stderr
+    for name in ("ca_sd", "lane_scorer", "lanegcn", "lanegcn_sd", "lanegcn_do", "lanegcn_nh",
+                 "mpp", "mpp_sd", "mpp_do", "mpp_nh"):  # fmt: skip
+        assert name in done.stderr

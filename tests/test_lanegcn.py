@@ -30,9 +30,11 @@ from sdwrap.frenet import scene_to_frenet
 from sdwrap.models import lanegcn as lg
 from sdwrap.models.lanegcn_graph import (
     GraphLimits,
+    crop_lanes,
     graph_counts,
     graph_limits,
     lanegcn_graph,
+    nearest_pieces,
     relation_pairs,
 )
 from sdwrap.scene import AgentType, Scenario, SceneConfig, build_scene, stack_scenes
@@ -268,6 +270,53 @@ def test_graph_errors_name_the_field_to_change():
     assert isinstance(no_extra, GraphLimits)
 
 
+def test_nearest_pieces_are_kept_and_links_renumbered_to_the_kept_slots():
+    scene = chain_scene(fork_scenario())
+    valid = np.asarray(scene.lane_mask, bool)
+    tv = scene.agent_xy[0, -1]
+    dist = np.where(
+        np.asarray(scene.lane_point_mask, bool),
+        np.linalg.norm(scene.lane_xy - tv, axis=-1),
+        np.inf,
+    ).min(-1)
+    for budget in (1, 4, int(valid.sum()), SCENE.max_lanes):
+        index, keep = nearest_pieces(scene, budget)
+        chosen = index[keep]
+        assert len(chosen) == min(budget, valid.sum()) and (np.diff(chosen) > 0).all()
+        assert dist[chosen].max() <= np.sort(dist[valid])[len(chosen) - 1] + 1e-9
+        crop = crop_lanes(scene, index, keep)
+        np.testing.assert_array_equal(crop.lane_xy[keep], scene.lane_xy[chosen])
+        assert not crop.lane_mask[~keep].any() and not crop.lane_point_mask[~keep].any()
+        for field in ("lane_successors", "lane_predecessors", "lane_left", "lane_right"):
+            old, new = np.asarray(getattr(scene, field))[chosen], getattr(crop, field)[keep]
+            # A kept link points at the slot of the same piece; a link out of the crop is -1.
+            inside = np.isin(old, chosen) & (old >= 0)
+            np.testing.assert_array_equal(index[new[inside]], old[inside])
+            assert (new[~inside] == -1).all()
+            assert (getattr(crop, field)[~keep] == -1).all()
+
+
+def test_a_crop_that_holds_the_whole_scene_gives_the_uncropped_prediction(model, scenes, batched):
+    """The nearest-pieces crop renumbers the graph without changing it: cropped to as many
+    pieces and agents as the scenes have, the model predicts exactly what it does uncropped,
+    and a tighter crop reads fewer lanes and changes the prediction."""
+    apply, _ = batched
+    pieces = int(max(s.lane_mask.sum() for s in scenes))
+    agents = int(max(s.agent_mask.sum() for s in scenes))
+    params = model.init(jax.random.key(5), scenes[0], None)
+    full = apply(params, stack_scenes(scenes), stack_scenes([model.graph_fn(s) for s in scenes]))
+    for lanes, same in ((pieces, True), (3, False)):
+        cfg = dataclasses.replace(TINY, max_lanes=lanes, max_agents=agents)
+        cropped_model = lg.lanegcn_model(cfg, SCENE)
+        graphs = stack_scenes([cropped_model.graph_fn(s) for s in scenes])
+        assert graphs.senders.shape[1] == lanes * (SCENE.lane_points - 1)
+        pred = jax.vmap(cropped_model.apply, in_axes=(None, 0, 0))(
+            params, stack_scenes(scenes), graphs
+        )
+        close = np.allclose(pred.trajectories, full.trajectories, atol=1e-4)
+        assert close == same, lanes
+
+
 # ----------------------------------------------------------------------------------------------
 # Featurizer, pairs and loss.
 
@@ -450,7 +499,7 @@ def test_loss_decreases_when_overfitting_two_scenes(model, scenes, batched):
 
 def test_sumo_scenes_fit_the_budgets_and_run(model, batched):
     """Real scenes from the embedded SUMO dataset, when it has been generated: their graphs fit
-    the budgets of the recommended SceneConfig, and the model runs on them (cropped to the test
+    the budgets of the small config, and the model runs on them (cropped to the test
     shapes, to reuse the compiled functions)."""
     from sdwrap.data import sumo
 
@@ -460,10 +509,9 @@ def test_sumo_scenes_fit_the_budgets_and_run(model, batched):
         )
     except FileNotFoundError:
         pytest.skip("the SUMO dataset is not generated (python -m sdwrap.data.sumo)")
-    recommended = SceneConfig(max_agents=32, max_lanes=128, crop_radius_m=100.0)
-    limits = graph_limits(recommended)
+    small = lg.lanegcn_model("small")  # the nearest 64 pieces of a default SceneConfig scene
     for scenario in scenarios:
-        lanegcn_graph(build_scene(scenario, recommended), limits)  # raises if over budget
+        small.graph_fn(build_scene(scenario, SceneConfig()))  # raises if over budget
     _, loss_grad = batched
     scenes = [build_scene(s, SCENE) for s in scenarios]
     graphs = stack_scenes([model.graph_fn(s) for s in scenes])

@@ -175,3 +175,43 @@ def test_an_sd_predictor_with_history_dropout_trains_and_validates_through_the_w
     losses = [float(r.split(",")[-1]) for r in rows if ",train,loss," in r]
     assert losses[-1] < losses[0]
     assert np.isfinite(out["val"]["min_ade_m"]) and 0 <= out["val"]["orp_pct"] <= 100
+
+
+def test_lanegcn_over_its_nearest_lanes_trains_with_the_batch_pooled_loss(readers, tmp_path):
+    """LaneGCN (tiny) reading the 16 nearest lane pieces and 8 nearest agents of the default
+    scenes, its loss normalised over all supervised actors of the batch (`Model.pool_loss`),
+    without the TV history (the NH variant)."""
+    import dataclasses
+
+    from sdwrap.models import lanegcn as lg
+    from sdwrap.training.tasks import predictor_task
+
+    cfg = dataclasses.replace(lg.get_config("tiny"), max_lanes=16, max_agents=8)
+    model = lg.lanegcn_model(cfg)
+    task = predictor_task(model, history="none")
+    assert task.pool_loss is model.pool_loss is not None
+    config = TrainConfig(epochs=6, batch_size=8, learning_rate=1e-2, progress=False)
+    out = train(task, readers[0], readers[1], config, tmp_path)
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    losses = [float(r.split(",")[-1]) for r in rows if ",train,loss," in r]
+    assert losses[-1] < losses[0]
+    assert np.isfinite(out["val"]["min_ade_m"]) and 0 <= out["val"]["orp_pct"] <= 100
+
+
+def test_the_graph_cache_returns_each_scene_its_own_graph(readers):
+    """Keyed by content: a cached graph equals a fresh one, and a scene that differs only in
+    one lane link gets its own graph (a cache keyed by scenario id would hand it the first's)."""
+    from sdwrap.models.lanegcn import lanegcn_model
+    from sdwrap.training.data import GraphCache
+
+    graph_fn = lanegcn_model("tiny").graph_fn
+    cache = GraphCache(graph_fn, max_entries=2)
+    scenes = [readers[1][i].example.scene for i in range(3)]
+    moved = jax.tree.map(np.copy, scenes[0])
+    moved.lane_successors[np.argmax(moved.lane_successors[:, 0] >= 0), 0] = -1
+    assert not np.array_equal(graph_fn(moved).senders, graph_fn(scenes[0]).senders)
+    for scene in scenes + [moved, scenes[0]]:
+        got, want = cache(scene), graph_fn(scene)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert len(cache) == 2  # full: later graphs are built, not stored

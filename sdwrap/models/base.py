@@ -41,6 +41,9 @@ class Model:
       TV's ground truth `scene.future_xy[0]` in the scene's frame; `rng` drives dropout or any
       other training-time randomness.
     graph_fn(scene with numpy arrays) -> graph pytree of numpy arrays (fixed shapes per config).
+    pool_loss(diagnostics with a batch axis, padding examples zeroed) -> the batch loss, for
+      models whose loss is normalised over the whole batch rather than per scene (LaneGCN
+      averages over all supervised actors of the batch); None: the mean of per-scene losses.
     """
 
     name: str
@@ -48,3 +51,4 @@ class Model:
     apply: Callable[[Params, Scene, Graph], Prediction]
     loss: Callable[[Params, Scene, Graph, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
     graph_fn: Callable[[Scene], Graph] = no_graph
+    pool_loss: Callable[[dict[str, jax.Array]], jax.Array] | None = None

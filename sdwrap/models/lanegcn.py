@@ -75,6 +75,10 @@ class LaneGCNConfig:
     cls_coef, reg_coef, margin, cls_threshold_m, cls_ignore_m: the loss (`lanegcn_loss_terms`).
     supervise_all_actors: the official loss trains on every actor with a known future; False
       supervises the TV (agent 0) only.
+    max_lanes, max_agents: the model reads only the lane pieces nearest to the TV (chosen on
+      the host, `lanegcn_graph.nearest_pieces`) and the agents nearest to it (a Scene orders
+      agents TV first, then by distance); None reads the whole scene. The cost of a step is
+      about linear in nodes and agents, so this is the CPU budget's main lever.
     """
 
     n_actor: int = 128
@@ -100,6 +104,8 @@ class LaneGCNConfig:
     cls_threshold_m: float = 2.0
     cls_ignore_m: float = 0.2
     supervise_all_actors: bool = True
+    max_lanes: int | None = None
+    max_agents: int | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "actor_channels", tuple(self.actor_channels))
@@ -108,7 +114,8 @@ class LaneGCNConfig:
 CONFIGS = {
     "paper": LaneGCNConfig(),
     # The CPU default: a quarter of the widths, half the LaneConv layers, one block per ActorNet
-    # group and one Att per fusion block; the same structure (scales, relations, heads, loss).
+    # group and one Att per fusion block; the same structure (scales, relations, heads, loss),
+    # over the nearest lanes and agents only.
     "small": LaneGCNConfig(
         n_actor=32,
         n_map=32,
@@ -117,6 +124,13 @@ CONFIGS = {
         map_layers=2,
         m2m_layers=2,
         fusion_layers=1,
+        # 64 pieces of 20 m reach 73 m from the TV in 90% of the SUMO val scenes (median: the
+        # whole scene) and hold every TV future within 3 m of a lane; a train step of batch 32
+        # takes 0.58 s on 2 cores, against 2.1 s reading all 256 pieces and 64 agents.
+        max_lanes=64,
+        max_agents=24,
+        # The nearest pieces hold the forks: up to 2.2 extra edges per node on SUMO train scenes.
+        extra_edges_per_node=3.0,
     ),
     # For unit tests only.
     "tiny": LaneGCNConfig(
@@ -467,6 +481,28 @@ class Features:
     node_meta: jax.Array
 
 
+def model_view(scene: Scene, graph: LaneGraph, max_agents: int | None) -> Scene:
+    """The part of a scene the model reads: the pieces the graph was built over
+    (`graph.lane_index`) and the first `max_agents` agents (None: all). Any frame."""
+    keep = graph.lane_keep.astype(bool)
+    index = graph.lane_index
+    scene = scene.replace(
+        lane_xy=scene.lane_xy[index],
+        lane_point_mask=scene.lane_point_mask[index] & keep[:, None],
+        lane_mask=scene.lane_mask[index] & keep,
+    )
+    if max_agents is None or max_agents >= scene.agent_mask.shape[0]:
+        return scene
+    a = slice(0, max_agents)
+    return scene.replace(
+        agent_xy=scene.agent_xy[a],
+        agent_valid=scene.agent_valid[a],
+        agent_mask=scene.agent_mask[a],
+        future_xy=scene.future_xy[a],
+        future_valid=scene.future_valid[a],
+    )
+
+
 def featurize(scene: Scene) -> Features:
     """`Features` of one scene (no batch axis), from its positions in whatever frame it is in."""
     xy, valid = scene.agent_xy, scene.agent_valid.astype(bool)
@@ -665,7 +701,9 @@ def lanegcn_model(
     graph_fn(numpy scene) -> `LaneGraph`, padded to the budgets of `graph_limits(scene_config)`.
     """
     cfg = get_config(config)
-    limits = graph_limits(scene_config, cfg.num_scales, cfg.extra_edges_per_node, cfg.cross_dist_m)
+    limits = graph_limits(
+        scene_config, cfg.num_scales, cfg.extra_edges_per_node, cfg.cross_dist_m, cfg.max_lanes
+    )
 
     @functools.cache
     def structure():
@@ -684,6 +722,7 @@ def lanegcn_model(
 
     def apply(params, scene, graph) -> Prediction:
         check_graph(graph, limits)
+        scene = model_view(scene, graph, cfg.max_agents)
         reg, cls, _ = bind(params)(featurize(scene), graph, 1)
         order = jnp.argsort(-cls[0])
         scores = cls[0][order]
@@ -695,13 +734,14 @@ def lanegcn_model(
 
     def loss(params, scene, graph, rng):
         del rng
-        feats = featurize(scene)
         if scene.future_xy.shape[-2] != cfg.num_future:
             raise ValueError(
                 f"scene has {scene.future_xy.shape[-2]} future steps, "
                 f"LaneGCNConfig.num_future={cfg.num_future}"
             )
         check_graph(graph, limits)
+        scene = model_view(scene, graph, cfg.max_agents)
+        feats = featurize(scene)
         reg, cls, dropped = bind(params)(feats, graph)
         supervised = feats.actor_mask
         if not cfg.supervise_all_actors:
@@ -718,7 +758,14 @@ def lanegcn_model(
     def graph_fn(scene):
         return lanegcn_graph(scene, limits)
 
-    return Model(name="lanegcn", init=init, apply=apply, loss=loss, graph_fn=graph_fn)
+    return Model(
+        name="lanegcn",
+        init=init,
+        apply=apply,
+        loss=loss,
+        graph_fn=graph_fn,
+        pool_loss=lambda terms: pooled_loss(terms, cfg),
+    )
 
 
 __all__ = [
@@ -732,6 +779,7 @@ __all__ = [
     "get_config",
     "lanegcn_loss_terms",
     "lanegcn_model",
+    "model_view",
     "radius_pairs",
     "pooled_loss",
     "upsample_linear",

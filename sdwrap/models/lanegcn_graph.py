@@ -55,7 +55,10 @@ def relation_names(num_scales: int) -> tuple[str, ...]:
 class GraphLimits:
     """Fixed sizes of one scene's lane graph.
 
-    num_lanes, nodes_per_lane, max_lane_links: L, P = Pl - 1 (N = L * P nodes) and S.
+    num_lanes, nodes_per_lane, max_lane_links: L, P = Pl - 1 (N = L * P nodes) and S; L is the
+      number of pieces the model reads, the `scene_lanes` of a scene or fewer (the nearest ones,
+      `nearest_pieces`).
+    scene_lanes: the scene's own piece count (`SceneConfig.max_lanes`).
     names: the R relations; num_scales: dilations 2^0 .. 2^(num_scales - 1).
     extra_edges_per_node: f, the extra-edge budget X = ceil(f * N).
     cross_dist_m: the left/right search radius.
@@ -67,6 +70,15 @@ class GraphLimits:
     num_scales: int
     extra_edges_per_node: float
     cross_dist_m: float
+    scene_lanes: int = 0
+
+    def __post_init__(self):
+        if not self.scene_lanes:
+            object.__setattr__(self, "scene_lanes", self.num_lanes)
+
+    @property
+    def cropped(self) -> bool:
+        return self.num_lanes < self.scene_lanes
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -86,12 +98,18 @@ def graph_limits(
     num_scales: int = 6,
     extra_edges_per_node: float = 2.0,
     cross_dist_m: float = 6.0,
+    max_lanes: int | None = None,
 ) -> GraphLimits:
-    """The graph shapes of scenes built with `scene_config` (see the module docstring)."""
+    """The graph shapes of scenes built with `scene_config` (see the module docstring), over the
+    `max_lanes` pieces nearest to the TV (None: all of them)."""
     if scene_config.lane_points < 2:
         raise ValueError(f"SceneConfig.lane_points={scene_config.lane_points}: need >= 2")
+    if max_lanes is not None and max_lanes < 1:
+        raise ValueError(f"max_lanes={max_lanes}: need >= 1 (or None for all lanes)")
+    lanes = scene_config.max_lanes if max_lanes is None else min(max_lanes, scene_config.max_lanes)
     return GraphLimits(
-        num_lanes=scene_config.max_lanes,
+        num_lanes=lanes,
+        scene_lanes=scene_config.max_lanes,
         nodes_per_lane=scene_config.lane_points - 1,
         max_lane_links=scene_config.max_lane_links,
         num_scales=num_scales,
@@ -107,6 +125,8 @@ class LaneGraph:
     senders (N, R) int32, mask (N, R) bool: the first sender of each (receiver, relation).
     extra_receivers, extra_senders, extra_relations (X,) int32, extra_mask (X,) bool: the other
       edges. Empty slots hold 0 and mask False.
+    lane_index (L,) int32, lane_keep (L,) bool: the scene's pieces the nodes belong to (node id
+      = slot * P + i reads piece lane_index[slot]); slots with lane_keep False are empty.
     """
 
     senders: np.ndarray
@@ -115,6 +135,8 @@ class LaneGraph:
     extra_senders: np.ndarray
     extra_relations: np.ndarray
     extra_mask: np.ndarray
+    lane_index: np.ndarray
+    lane_keep: np.ndarray
 
 
 # ----------------------------------------------------------------------------------------------
@@ -210,7 +232,7 @@ def _check_shapes(scene: Scene, limits: GraphLimits) -> None:
         )
     lanes, points = np.shape(scene.lane_xy)[:2]
     links = np.shape(scene.lane_successors)[-1]
-    expected = (limits.num_lanes, limits.nodes_per_lane + 1, limits.max_lane_links)
+    expected = (limits.scene_lanes, limits.nodes_per_lane + 1, limits.max_lane_links)
     if (lanes, points, links) != expected:
         raise ValueError(
             f"scene has {lanes} lanes of {points} points with {links} links each, but the model "
@@ -219,9 +241,50 @@ def _check_shapes(scene: Scene, limits: GraphLimits) -> None:
         )
 
 
+def nearest_pieces(scene: Scene, max_lanes: int) -> tuple[np.ndarray, np.ndarray]:
+    """The `max_lanes` valid pieces nearest to the TV's current position (closest point), in
+    piece order: index (max_lanes,) int32 and keep (max_lanes,) bool (False: padding).
+
+    Chosen on the host from the Cartesian scene, so every Frenet frame of it reads the same
+    pieces (the graph is frame independent)."""
+    xy = np.asarray(scene.lane_xy, np.float64)
+    point_ok = np.asarray(scene.lane_point_mask, bool) & np.asarray(scene.lane_mask, bool)[:, None]
+    tv = np.asarray(scene.agent_xy, np.float64)[0, -1]
+    dist = np.where(point_ok, np.linalg.norm(xy - tv, axis=-1), np.inf).min(axis=-1)
+    order = np.argsort(dist, kind="stable")[:max_lanes]
+    chosen = np.sort(order[np.isfinite(dist[order])])
+    index = np.zeros(max_lanes, np.int32)
+    index[: len(chosen)] = chosen
+    keep = np.arange(max_lanes) < len(chosen)
+    return index, keep
+
+
+def crop_lanes(scene: Scene, index: np.ndarray, keep: np.ndarray) -> Scene:
+    """The scene with only the pieces `index` (numpy): geometry gathered, links renumbered to
+    the new slots (a link to a piece left out becomes -1), empty slots masked."""
+    new_id = np.full(np.shape(scene.lane_xy)[0] + 1, -1, np.int32)  # [-1] maps -1 to -1
+    new_id[index[keep]] = np.nonzero(keep)[0]
+
+    def links(x):
+        out = new_id[np.asarray(x)[index]]
+        return np.where(np.expand_dims(keep, tuple(range(1, out.ndim))), out, -1)
+
+    point_mask = np.asarray(scene.lane_point_mask)[index] & keep[:, None]
+    return scene.replace(
+        lane_xy=np.asarray(scene.lane_xy)[index],
+        lane_point_mask=point_mask,
+        lane_mask=np.asarray(scene.lane_mask)[index] & keep,
+        lane_orientation=np.asarray(scene.lane_orientation)[index],
+        lane_successors=links(scene.lane_successors),
+        lane_predecessors=links(scene.lane_predecessors),
+        lane_left=links(scene.lane_left),
+        lane_right=links(scene.lane_right),
+    )
+
+
 def relation_pairs(scene: Scene, limits: GraphLimits) -> dict[str, tuple[np.ndarray, ...]]:
-    """Unpadded (u, v) int32 arrays of every relation of one numpy scene."""
-    _check_shapes(scene, limits)
+    """Unpadded (u, v) int32 arrays of every relation of one numpy scene (already cropped to
+    `limits.num_lanes` pieces if the limits crop)."""
     lane_xy = np.asarray(scene.lane_xy, np.float64)
     ctr, vec, valid = node_geometry(lane_xy, np.asarray(scene.lane_point_mask, bool))
     n = limits.num_nodes
@@ -238,6 +301,7 @@ def relation_pairs(scene: Scene, limits: GraphLimits) -> dict[str, tuple[np.ndar
 def graph_counts(scene: Scene, limits: GraphLimits) -> dict[str, int]:
     """What a scene needs, for sizing the budget: edges per relation, extra edges (beyond the
     first sender of a receiver), and valid nodes."""
+    scene, _, _ = _cropped(scene, limits)
     pairs = relation_pairs(scene, limits)
     counts = {name: len(u) for name, (u, _) in pairs.items()}
     counts["extra"] = sum(len(u) - len(np.unique(u)) for u, _ in pairs.values())
@@ -246,12 +310,21 @@ def graph_counts(scene: Scene, limits: GraphLimits) -> dict[str, int]:
     return counts
 
 
+def _cropped(scene: Scene, limits: GraphLimits):
+    _check_shapes(scene, limits)
+    if not limits.cropped:
+        return scene, np.arange(limits.num_lanes, dtype=np.int32), np.ones(limits.num_lanes, bool)
+    index, keep = nearest_pieces(scene, limits.num_lanes)
+    return crop_lanes(scene, index, keep), index, keep
+
+
 def lanegcn_graph(scene: Scene, limits: GraphLimits) -> LaneGraph:
     """The padded `LaneGraph` of one scene with numpy leaves (fixed shapes from `limits`).
 
     Raises ValueError naming `LaneGCNConfig.extra_edges_per_node` when the scene has more extra
     edges than the budget, and naming the `SceneConfig` fields when its shapes do not match.
     """
+    scene, lane_index, lane_keep = _cropped(scene, limits)
     pairs = relation_pairs(scene, limits)
     n, names = limits.num_nodes, limits.names
     senders = np.zeros((n, len(names)), np.int32)
@@ -286,12 +359,16 @@ def lanegcn_graph(scene: Scene, limits: GraphLimits) -> LaneGraph:
         extra_senders=pad(ev.astype(np.int32)),
         extra_relations=pad(er),
         extra_mask=pad(np.ones(len(eu), bool)),
+        lane_index=lane_index,
+        lane_keep=lane_keep,
     )
 
 
 __all__ = [
     "GraphLimits",
     "LaneGraph",
+    "crop_lanes",
+    "nearest_pieces",
     "graph_counts",
     "graph_limits",
     "lanegcn_graph",

@@ -97,8 +97,47 @@ def stack_graphs(graphs: list) -> Any:
     return jax.tree.map(lambda *x: np.stack(x), *graphs)
 
 
+GRAPH_INPUTS = (
+    "lane_xy", "lane_point_mask", "lane_mask", "lane_successors", "lane_predecessors",
+    "lane_left", "lane_right", "agent_xy",
+)  # fmt: skip
+
+
+def scene_digest(scene) -> bytes:
+    """A digest of everything a host-side graph may read (map geometry, topology, agents)."""
+    h = hashlib.blake2b(digest_size=16)
+    for name in GRAPH_INPUTS:
+        a = np.ascontiguousarray(getattr(scene, name))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.digest()
+
+
+class GraphCache:
+    """Host-side model graphs by scene content, so that epochs after the first (and every
+    evaluation after the first) read them instead of rebuilding them: LaneGCN's graph costs
+    about as much CPU as its training step. Keyed by `scene_digest`, not by scenario id, so two
+    windows of one log can never share a graph; at most `max_entries` are kept."""
+
+    def __init__(self, graph_fn: Callable, max_entries: int = 50_000):
+        self.graph_fn, self.max_entries = graph_fn, max_entries
+        self._graphs: dict[bytes, Any] = {}
+
+    def __call__(self, scene):
+        key = scene_digest(scene)
+        graph = self._graphs.get(key)
+        if graph is None:
+            graph = self.graph_fn(scene)
+            if len(self._graphs) < self.max_entries:
+                self._graphs[key] = graph
+        return graph
+
+    def __len__(self) -> int:
+        return len(self._graphs)
+
+
 class _BatchWithGraph:
-    """Grain batch_fn: stacks records and the model graphs of their scenes (picklable)."""
+    """Grain batch_fn: stacks records and the model graphs of their scenes."""
 
     def __init__(self, graph_fn: Callable):
         self.graph_fn = graph_fn

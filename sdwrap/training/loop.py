@@ -37,7 +37,7 @@ from sdwrap import metrics
 from sdwrap.data.shards import ShardReader
 from sdwrap.models.base import no_graph
 from sdwrap.training.checkpoint import Checkpoints
-from sdwrap.training.data import ModelBatch, batches_per_epoch, epoch_batches
+from sdwrap.training.data import GraphCache, ModelBatch, batches_per_epoch, epoch_batches
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +48,9 @@ class Task:
     loss(params, example, graph, rng) -> (scalar, dict of scalar diagnostics);
     evaluate(params, example, graph) -> dict of scalar metrics (names as in
       `sdwrap.metrics.prediction_metrics`, so `metrics.summarise` turns them into table units);
-    graph_fn(scene) -> host-side graph of one scene (`sdwrap.models.base.Model.graph_fn`).
+    graph_fn(scene) -> host-side graph of one scene (`sdwrap.models.base.Model.graph_fn`);
+    pool_loss(batched diagnostics) -> batch loss, in place of the mean of per-example losses
+      (`sdwrap.models.base.Model.pool_loss`).
     """
 
     name: str
@@ -56,6 +58,7 @@ class Task:
     loss: Callable
     evaluate: Callable
     graph_fn: Callable = no_graph
+    pool_loss: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +74,7 @@ class TrainConfig:
     epochs: int = 10
     batch_size: int = 32
     learning_rate: float = 1e-3
-    lr_boundaries: tuple[int, ...] = ()
+    lr_boundaries: tuple[float, ...] = ()
     lr_factors: tuple[float, ...] = ()
     grad_clip: float = 0.0
     optimizer: str = "adam"
@@ -93,7 +96,7 @@ def learning_rate_schedule(config: TrainConfig, steps_per_epoch: int) -> optax.S
     if not config.lr_boundaries:
         return optax.constant_schedule(config.learning_rate)
     values = [config.learning_rate, *(config.learning_rate * f for f in config.lr_factors)]
-    boundaries = [b * steps_per_epoch for b in config.lr_boundaries]
+    boundaries = [int(round(b * steps_per_epoch)) for b in config.lr_boundaries]
     return optax.join_schedules([optax.constant_schedule(v) for v in values], boundaries=boundaries)
 
 
@@ -224,6 +227,8 @@ def train(
     sharded = NamedSharding(mesh, P("data"))
     tx = optimizer(config, steps_per_epoch)
     init_key, base_key = jax.random.split(jax.random.key(config.seed))
+    if task.graph_fn is not no_graph:  # every epoch reads the same scenes' graphs
+        task = dataclasses.replace(task, graph_fn=GraphCache(task.graph_fn))
     example, graph = _first_example(train_reader, task.graph_fn)
     params = task.init(init_key, example, graph)
     state = {"params": params, "opt_state": tx.init(params)}
@@ -264,7 +269,10 @@ def train(
         weight = batch.example.mask.astype(jnp.float32)
         count = jnp.maximum(jnp.sum(weight), 1.0)
         mean = lambda x: jnp.sum(jnp.where(weight > 0, x, 0.0)) / count  # noqa: E731
-        return mean(losses), jax.tree.map(mean, aux)
+        if task.pool_loss is None:
+            return mean(losses), jax.tree.map(mean, aux)
+        kept = jax.tree.map(lambda x: jnp.where(weight > 0, x, 0.0), aux)
+        return task.pool_loss(kept), jax.tree.map(mean, aux)
 
     @jax.jit
     def train_step(state, batch, key):

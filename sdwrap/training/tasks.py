@@ -118,4 +118,4 @@ def predictor_task(
             pred = aggregate.greedy_sampling(c, p_c)
         return metrics.prediction_metrics(pred, scene)
 
-    return Task(name or model.name, init, loss, evaluate, model.graph_fn)
+    return Task(name or model.name, init, loss, evaluate, model.graph_fn, model.pool_loss)
