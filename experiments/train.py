@@ -1,13 +1,15 @@
 """Train (or, for the parameter-free baselines, evaluate) a motion predictor.
 
+    python experiments/train.py --model=mpp_sd [--config=small|paper] [--epochs=N]
+        [--batch_size=N] [--workdir=runs/mpp_sd] [--resume] [--max_steps=N]
     python experiments/train.py --model=ca_sd [--data=av2:DIR] [--max_scenarios=N]
-    python experiments/train.py --model=lane_scorer [--epochs=N] [--batch_size=N]
-        [--workdir=runs/lane_scorer] [--resume] [--max_steps=N]
 
 Baselines (ca, ca_sd: constant acceleration, Cartesian and along every centreline) are
-evaluated on --split. Learned models train on the train split of --data (preprocessed into
-cached shards on first use) with their paper defaults (`sdwrap.zoo.TRAIN_CONFIGS`), validate
-after every epoch, checkpoint to --workdir and continue an interrupted run with --resume.
+evaluated on --split. Learned models (lane_scorer; lanegcn and mpp with the _sd, _do and _nh
+variants) train on the train split of --data (preprocessed into cached shards on first use)
+with their default budgets (`sdwrap.zoo.TRAIN_CONFIGS`, or the paper's schedule with
+--config=paper), validate after every epoch, checkpoint to --workdir, continue an interrupted
+run with --resume, and end with a short report on original and perturbed val scenes.
 """
 
 from __future__ import annotations
