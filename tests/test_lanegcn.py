@@ -310,7 +310,7 @@ def test_a_crop_that_holds_the_whole_scene_gives_the_uncropped_prediction(model,
         cropped_model = lg.lanegcn_model(cfg, SCENE)
         graphs = stack_scenes([cropped_model.graph_fn(s) for s in scenes])
         assert graphs.senders.shape[1] == lanes * (SCENE.lane_points - 1)
-        pred = jax.vmap(cropped_model.apply, in_axes=(None, 0, 0))(
+        pred = jax.jit(jax.vmap(cropped_model.apply, in_axes=(None, 0, 0)))(
             params, stack_scenes(scenes), graphs
         )
         close = np.allclose(pred.trajectories, full.trajectories, atol=1e-4)
