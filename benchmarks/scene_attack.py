@@ -103,7 +103,7 @@ def main(argv):
     max_scenes = 4 if FLAGS.quick else FLAGS.max_scenes
     scenes = min(len(reader), max_scenes) if max_scenes else len(reader)
     batch_size = min(FLAGS.batch_size, scenes)
-    wants_sd = any(n == "ca_sd" or n.endswith("_sd") for n in FLAGS.models)
+    wants_sd = any(n.endswith("_sd") for n in FLAGS.models)  # ca_sd included
     names = _rows(FLAGS.models, wants_sd)
     entries = [zoo.entry(name, reader, FLAGS.runs) for name in names]
     prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None

@@ -160,6 +160,15 @@ def test_history_dropping_keeps_only_the_current_position(readers):
     np.testing.assert_array_equal(dropped.agent_xy[1:], scene.agent_xy[1:])
 
 
+def assert_trains_and_validates(task, readers, config, workdir):
+    """The training loss falls from the first logged step to the last, and val is scored."""
+    out = train(task, readers[0], readers[1], config, workdir)
+    rows = (workdir / "metrics.csv").read_text().splitlines()
+    losses = [float(r.split(",")[-1]) for r in rows if ",train,loss," in r]
+    assert losses[-1] < losses[0]
+    assert np.isfinite(out["val"]["min_ade_m"]) and 0 <= out["val"]["orp_pct"] <= 100
+
+
 def test_an_sd_predictor_with_history_dropout_trains_and_validates_through_the_wrapper(
     readers, tmp_path
 ):
@@ -170,11 +179,7 @@ def test_an_sd_predictor_with_history_dropout_trains_and_validates_through_the_w
 
     task = predictor_task(multipath_model("tiny"), frame="sd", history="dropout")
     config = TrainConfig(epochs=3, batch_size=8, learning_rate=3e-3, progress=False)
-    out = train(task, readers[0], readers[1], config, tmp_path)
-    rows = (tmp_path / "metrics.csv").read_text().splitlines()
-    losses = [float(r.split(",")[-1]) for r in rows if ",train,loss," in r]
-    assert losses[-1] < losses[0]
-    assert np.isfinite(out["val"]["min_ade_m"]) and 0 <= out["val"]["orp_pct"] <= 100
+    assert_trains_and_validates(task, readers, config, tmp_path)
 
 
 def test_lanegcn_over_its_nearest_lanes_trains_with_the_batch_pooled_loss(readers, tmp_path):
@@ -191,11 +196,7 @@ def test_lanegcn_over_its_nearest_lanes_trains_with_the_batch_pooled_loss(reader
     task = predictor_task(model, history="none")
     assert task.pool_loss is model.pool_loss is not None
     config = TrainConfig(epochs=6, batch_size=8, learning_rate=1e-2, progress=False)
-    out = train(task, readers[0], readers[1], config, tmp_path)
-    rows = (tmp_path / "metrics.csv").read_text().splitlines()
-    losses = [float(r.split(",")[-1]) for r in rows if ",train,loss," in r]
-    assert losses[-1] < losses[0]
-    assert np.isfinite(out["val"]["min_ade_m"]) and 0 <= out["val"]["orp_pct"] <= 100
+    assert_trains_and_validates(task, readers, config, tmp_path)
 
 
 def test_the_graph_cache_returns_each_scene_its_own_graph(readers):
