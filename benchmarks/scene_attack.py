@@ -60,7 +60,10 @@ flags.DEFINE_bool("progress", True, "progress bars")
 
 
 def _train(name: str) -> None:
-    print(f"no {name} checkpoint in {zoo.run_dir(name, FLAGS.runs)}: training it first")
+    print(
+        f"no {name} checkpoint (or no calibration of its newest one) in "
+        f"{zoo.run_dir(name, FLAGS.runs)}: training it first"
+    )
     zoo.train_named(name, runs=FLAGS.runs, resume=True, progress=FLAGS.progress)
 
 

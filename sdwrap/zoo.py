@@ -10,12 +10,14 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from sdwrap import calibration
 from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
 from sdwrap.models.base import Model
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
-from sdwrap.training import TrainConfig, restore_params, train
+from sdwrap.training import Checkpoints, TrainConfig, restore_params, train
 from sdwrap.training.data import prepared_shards
+from sdwrap.training.loop import load_calibration, restore_run
 from sdwrap.training.tasks import lane_scorer_task, model_input, predictor_task
 
 DEFAULT_RUNS = Path("runs")
@@ -116,8 +118,25 @@ def task(name: str, config: str = "small", prior: Prior | None = None):
                           name=name)  # fmt: skip
 
 
+def calibrates(name: str) -> bool:
+    """Whether the named model's probabilities get a fitted temperature (LaneGCN's do)."""
+    return name in PREDICTORS and model(split_name(name)[0]).calibrate_probabilities
+
+
 def trained(name: str, runs: str | Path = DEFAULT_RUNS) -> bool:
-    return (run_dir(name, runs) / "checkpoints").exists()
+    """A checkpoint exists (and, for a calibrated model, the newest one has its temperature;
+    `train_named(..., resume=True)` fits a missing one)."""
+    directory = run_dir(name, runs) / "checkpoints"
+    if not directory.exists():
+        return False
+    if not calibrates(name):
+        return True
+    checkpoints = Checkpoints(directory)
+    try:
+        steps = checkpoints.steps()
+    finally:
+        checkpoints.close()
+    return bool(steps) and load_calibration(run_dir(name, runs), max(steps)) is not None
 
 
 def lane_scorer_prior(reader: ShardReader, runs: str | Path = DEFAULT_RUNS) -> Prior | None:
@@ -181,11 +200,23 @@ def entry(
     family, frame, history = split_name(name)
     net = model(family, config)
     workdir = Path(workdir) if workdir else run_dir(name, runs)
-    params = restore_params(task(name, config), reader, workdir, train_config(name, config))
-    if params is None:
+    restored = restore_run(task(name, config), reader, workdir, train_config(name, config))
+    if restored is None:
         raise FileNotFoundError(f"{name} has no checkpoint in {workdir}; train it")
+    step, params = restored
+    temperature = 1.0
+    if net.calibrate_probabilities:
+        temperature = load_calibration(workdir, step)
+        if temperature is None:
+            raise FileNotFoundError(
+                f"{workdir}: no calibration for checkpoint {step}; fit it with "
+                f"`python experiments/train.py --model={name} --resume`"
+            )
 
     def predict(scene, graph):
-        return net.apply(params, model_input(scene, history), graph)
+        pred = net.apply(params, model_input(scene, history), graph)
+        if net.calibrate_probabilities:
+            pred = calibration.temperature_scale(pred, temperature)
+        return pred
 
     return Entry(display_name(name), predict, frame == "sd", net.graph_fn)

@@ -13,6 +13,7 @@ import pytest
 
 from sdwrap.data.shards import ShardReader
 from sdwrap.training import CheckpointError, Checkpoints, TrainConfig, restore_params, train
+from sdwrap.training.loop import load_calibration
 from sdwrap.training.tasks import drop_tv_history, lane_scorer_task
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -167,6 +168,7 @@ def assert_trains_and_validates(task, readers, config, workdir):
     losses = [float(r.split(",")[-1]) for r in rows if ",train,loss," in r]
     assert losses[-1] < losses[0]
     assert np.isfinite(out["val"]["min_ade_m"]) and 0 <= out["val"]["orp_pct"] <= 100
+    return out
 
 
 def test_an_sd_predictor_with_history_dropout_trains_and_validates_through_the_wrapper(
@@ -196,7 +198,22 @@ def test_lanegcn_over_its_nearest_lanes_trains_with_the_batch_pooled_loss(reader
     task = predictor_task(model, history="none")
     assert task.pool_loss is model.pool_loss is not None
     config = TrainConfig(epochs=6, batch_size=8, learning_rate=1e-2, progress=False)
-    assert_trains_and_validates(task, readers, config, tmp_path)
+    out = assert_trains_and_validates(task, readers, config, tmp_path)
+
+    # LaneGCN's scores are calibrated: a temperature fitted after every epoch, the last one
+    # saved for the final checkpoint.
+    fits = [r for r in (tmp_path / "metrics.csv").read_text().splitlines()
+            if ",calibration,temperature," in r]  # fmt: skip
+    assert len(fits) == config.epochs
+    saved = json.loads((tmp_path / "calibration.json").read_text())
+    assert saved["step"] == out["step"] and saved["temperature"] == out["temperature"] > 0
+    assert saved["nll"] <= saved["nll_at_1"]
+    # A finished run whose calibration is lost refits it on resume, without training further.
+    (tmp_path / "calibration.json").unlink()
+    again = train(task, readers[0], readers[1], config, tmp_path, resume=True)
+    assert again["step"] == out["step"]
+    assert again["temperature"] == pytest.approx(out["temperature"], rel=1e-6)
+    assert load_calibration(tmp_path, out["step"]) == pytest.approx(out["temperature"], rel=1e-6)
 
 
 def test_the_graph_cache_returns_each_scene_its_own_graph(readers):

@@ -44,6 +44,9 @@ class Model:
     pool_loss(diagnostics with a batch axis, padding examples zeroed) -> the batch loss, for
       models whose loss is normalised over the whole batch rather than per scene (LaneGCN
       averages over all supervised actors of the batch); None: the mean of per-scene losses.
+    calibrate_probabilities: `apply`'s probabilities only rank the modes (scores not trained as
+      a likelihood), so training fits them a temperature (`sdwrap.calibration`) that evaluation
+      and the benchmark apply.
     """
 
     name: str
@@ -52,3 +55,4 @@ class Model:
     loss: Callable[[Params, Scene, Graph, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
     graph_fn: Callable[[Scene], Graph] = no_graph
     pool_loss: Callable[[dict[str, jax.Array]], jax.Array] | None = None
+    calibrate_probabilities: bool = False

@@ -691,7 +691,8 @@ def lanegcn_model(
 
     init(rng, scene, graph) -> params (nested dict of arrays).
     apply(params, scene, graph) -> `Prediction`: the TV's K trajectories (K, Tf, 2) in the
-      scene's frame, sorted by score, probabilities = softmax of the scores, all modes valid.
+      scene's frame, sorted by score, probabilities = softmax of the scores, all modes valid
+      (uncalibrated: `calibrate_probabilities`, `sdwrap.calibration`).
     loss(params, scene, graph, rng) -> (per-scene loss, diagnostics): the official loss on every
       actor with a known future (`supervise_all_actors`), against `scene.future_xy` in the
       scene's frame. Diagnostics: loss, cls_loss, reg_loss, the sums and counts behind them
@@ -765,6 +766,9 @@ def lanegcn_model(
         loss=loss,
         graph_fn=graph_fn,
         pool_loss=lambda terms: pooled_loss(terms, cfg),
+        # The max-margin term leaves scores only `margin` apart: a softmax over them is not a
+        # likelihood.
+        calibrate_probabilities=True,
     )
 
 

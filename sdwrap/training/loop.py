@@ -33,7 +33,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
-from sdwrap import metrics
+from sdwrap import calibration, metrics
 from sdwrap.data.shards import ShardReader
 from sdwrap.models.base import no_graph
 from sdwrap.training.checkpoint import Checkpoints
@@ -50,7 +50,10 @@ class Task:
       `sdwrap.metrics.prediction_metrics`, so `metrics.summarise` turns them into table units);
     graph_fn(scene) -> host-side graph of one scene (`sdwrap.models.base.Model.graph_fn`);
     pool_loss(batched diagnostics) -> batch loss, in place of the mean of per-example losses
-      (`sdwrap.models.base.Model.pool_loss`).
+      (`sdwrap.models.base.Model.pool_loss`);
+    fit(params, example, graph) -> `sdwrap.calibration.fit_data` of one example, for tasks
+      whose probabilities are calibrated: the loop then fits a temperature on training scenes
+      after every epoch (`calibration.json`) and calls `evaluate(..., temperature)` with it.
     """
 
     name: str
@@ -59,6 +62,7 @@ class Task:
     evaluate: Callable
     graph_fn: Callable = no_graph
     pool_loss: Callable | None = None
+    fit: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +73,8 @@ class TrainConfig:
     (and one at the end of every epoch); keep_checkpoints; max_steps: stop after this many steps
     in total (0: run all epochs), the way a time limit or a kill would; max_eval_scenes: score
     at most this many val scenes per epoch (0: all); eval_batch_size (0: batch_size);
-    optimizer: "adam" (the papers') or "sgd"."""
+    optimizer: "adam" (the papers') or "sgd"; calibration_scenes: training scenes (the first
+    ones, in file order) of the temperature fit of tasks with `fit`."""
 
     epochs: int = 10
     batch_size: int = 32
@@ -85,6 +90,7 @@ class TrainConfig:
     max_eval_scenes: int = 0
     eval_batch_size: int = 0
     progress: bool = True
+    calibration_scenes: int = 1024
 
 
 def learning_rate_schedule(config: TrainConfig, steps_per_epoch: int) -> optax.Schedule:
@@ -148,11 +154,15 @@ def _mesh():
 
 
 def make_evaluator(task: Task):
-    """A jitted (params, ModelBatch) -> dict of (B,) per-example metrics."""
+    """A jitted (params, ModelBatch[, temperature]) -> dict of (B,) per-example metrics."""
 
     @jax.jit
-    def evaluate(params, batch: ModelBatch):
-        return jax.vmap(task.evaluate, in_axes=(None, 0, 0))(params, batch.example, batch.graph)
+    def evaluate(params, batch: ModelBatch, temperature=1.0):
+        if task.fit is None:
+            fn = task.evaluate
+        else:
+            fn = lambda p, ex, g: task.evaluate(p, ex, g, temperature)  # noqa: E731
+        return jax.vmap(fn, in_axes=(None, 0, 0))(params, batch.example, batch.graph)
 
     return evaluate
 
@@ -166,8 +176,10 @@ def evaluate_task(
     max_scenes: int = 0,
     progress: bool = False,
     evaluator=None,
+    temperature: float = 1.0,
 ) -> dict[str, float]:
-    """Mean metrics (`metrics.summarise`) of `task.evaluate` over the records of `reader`."""
+    """Mean metrics (`metrics.summarise`) of `task.evaluate` over the records of `reader`
+    (with `temperature` applied to the probabilities of a task with `fit`)."""
     evaluator = evaluator or make_evaluator(task)
     rows, seen = [], 0
     stream = epoch_batches(
@@ -178,7 +190,7 @@ def evaluate_task(
         keep = np.asarray(batch.example.mask)
         if max_scenes:
             keep &= np.arange(keep.size) < max_scenes - seen
-        values = evaluator(params, batch)
+        values = evaluator(params, batch, temperature)
         rows.append({k: np.asarray(v)[keep] for k, v in values.items()})
         seen += int(keep.sum())
         bar.update(int(keep.sum()))
@@ -187,6 +199,63 @@ def evaluate_task(
     bar.close()
     merged = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     return metrics.summarise(merged)
+
+
+CALIBRATION_FILE = "calibration.json"
+
+
+def make_fitter(task: Task):
+    """A jitted (params, examples, graphs) -> batched `task.fit`."""
+    return jax.jit(jax.vmap(task.fit, in_axes=(None, 0, 0)))
+
+
+def fit_task_temperature(
+    task: Task,
+    params,
+    reader: ShardReader,
+    *,
+    max_scenes: int = 1024,
+    batch_size: int = 32,
+    fitter=None,
+) -> dict[str, float]:
+    """`calibration.fit_temperature` of `task.fit` over the first `max_scenes` of `reader`."""
+    if task.fit is None:
+        raise ValueError(f"task {task.name!r} has no fit: its probabilities are not calibrated")
+    fitter = fitter or make_fitter(task)
+    parts, seen = [], 0
+    stream = epoch_batches(
+        reader, batch_size, shuffle=False, pad_remainder=True, graph_fn=task.graph_fn
+    )
+    for batch in stream:
+        keep = np.asarray(batch.example.mask) & (np.arange(batch_size) < max_scenes - seen)
+        data = jax.device_get(fitter(params, batch.example, batch.graph))
+        data["ok"] = np.asarray(data["ok"]) & keep
+        parts.append(data)
+        seen += int(keep.sum())
+        if seen >= max_scenes:
+            break
+    stacked = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return calibration.fit_temperature(stacked)
+
+
+def save_calibration(workdir: str | Path, step: int, fitted: dict[str, float]) -> None:
+    """Write `calibration.json` for the checkpoint at `step` (atomically: no half file)."""
+    path = Path(workdir) / CALIBRATION_FILE
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"step": step, **fitted}, indent=2))
+    tmp.replace(path)
+
+
+def load_calibration(workdir: str | Path, step: int) -> float | None:
+    """The temperature fitted for the checkpoint at `step`; None if there is none for it."""
+    path = Path(workdir) / CALIBRATION_FILE
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+        return float(data["temperature"]) if data["step"] == step else None
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not a calibration file ({err}); delete it to refit") from err
 
 
 def train(
@@ -284,12 +353,23 @@ def train(
         return {"params": params, "opt_state": opt_state}, {"loss": loss, **aux}
 
     evaluator = make_evaluator(task)
+    fitter = None if task.fit is None else make_fitter(task)
+    temperature = (load_calibration(workdir, step) if task.fit else None) or 1.0
+
+    def calibrate(epoch: int) -> float:
+        fitted = fit_task_temperature(
+            task, state["params"], train_reader, max_scenes=config.calibration_scenes,
+            batch_size=config.eval_batch_size or config.batch_size, fitter=fitter,
+        )  # fmt: skip
+        save_calibration(workdir, step, fitted)
+        log.write(step, epoch, "calibration", fitted)
+        return fitted["temperature"]
 
     def validate(epoch: int) -> dict[str, float]:
         summary = evaluate_task(
             task, state["params"], val_reader,
             batch_size=config.eval_batch_size or config.batch_size,
-            max_scenes=config.max_eval_scenes, evaluator=evaluator,
+            max_scenes=config.max_eval_scenes, evaluator=evaluator, temperature=temperature,
         )  # fmt: skip
         log.write(step, epoch, "val", summary)
         return summary
@@ -336,6 +416,8 @@ def train(
                 break
         if step % steps_per_epoch == 0 or step >= total_steps:
             save(step)
+            if task.fit is not None:
+                temperature = calibrate(epoch)
             if val_reader is not None and step % steps_per_epoch == 0:
                 val_summary = validate(epoch)
                 tqdm.write(
@@ -344,6 +426,9 @@ def train(
                 )
     bar.close()
     checkpoints.close()
+    if task.fit is not None and load_calibration(workdir, step) is None:
+        # A run that ended before this calibration existed, resumed at its end.
+        temperature = calibrate(step // steps_per_epoch)
     if val_reader is not None and not val_summary:
         # Stopped inside an epoch (max_steps) or resumed at the end: still report val.
         val_summary = validate(step // steps_per_epoch)
@@ -353,11 +438,12 @@ def train(
         "epoch": step // steps_per_epoch,
         "val": val_summary,
         "workdir": str(workdir),
+        "temperature": temperature,
     }
 
 
-def restore_params(task: Task, reader: ShardReader, workdir: str | Path, config: TrainConfig):
-    """The parameters of the newest good checkpoint of the run in `workdir` (None if none)."""
+def restore_run(task: Task, reader: ShardReader, workdir: str | Path, config: TrainConfig):
+    """(step, params) of the newest good checkpoint of the run in `workdir` (None if none)."""
     steps_per_epoch = max(batches_per_epoch(reader, config.batch_size), 1)
     tx = optimizer(config, steps_per_epoch)
     example, graph = _first_example(reader, task.graph_fn)
@@ -368,7 +454,13 @@ def restore_params(task: Task, reader: ShardReader, workdir: str | Path, config:
         restored = checkpoints.restore(state)
     finally:
         checkpoints.close()
-    return None if restored is None else restored[1]["params"]
+    return None if restored is None else (restored[0], restored[1]["params"])
+
+
+def restore_params(task: Task, reader: ShardReader, workdir: str | Path, config: TrainConfig):
+    """The parameters of the newest good checkpoint of the run in `workdir` (None if none)."""
+    restored = restore_run(task, reader, workdir, config)
+    return None if restored is None else restored[1]
 
 
 __all__ = [
@@ -376,8 +468,12 @@ __all__ = [
     "Task",
     "TrainConfig",
     "evaluate_task",
+    "fit_task_temperature",
+    "load_calibration",
     "make_evaluator",
     "optimizer",
     "restore_params",
+    "restore_run",
+    "save_calibration",
     "train",
 ]

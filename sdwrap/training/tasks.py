@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from sdwrap import aggregate, metrics
+from sdwrap import aggregate, calibration, metrics
 from sdwrap.centrelines import training_centreline
 from sdwrap.data.shards import Example
 from sdwrap.models.base import Model
@@ -92,23 +92,44 @@ def predictor_task(
     """A `Model` trained in the TV frame ("cartesian") or in the frame of C* with the loss in
     Frenet coordinates ("sd"), with the TV history kept, dropped out or removed. Validation runs
     the model as the benchmark does: directly, or through the wrapper with greedy sampling
-    (the lane scorer's `prior(scene, centrelines)` if given, else a uniform prior)."""
+    (the lane scorer's `prior(scene, centrelines)` if given, else a uniform prior).
+
+    For a model with `calibrate_probabilities`, the task's `fit` gives the data of the
+    temperature fit (`sdwrap.calibration`): the model's prediction in its training frame, the
+    TV's input as at inference, against the ground truth there; `evaluate` then takes the
+    fitted temperature and applies it to the model's probabilities (per centreline, before
+    greedy sampling, for SD).
+    """
     if frame not in FRAMES or history not in HISTORIES:
         raise ValueError(f"frame {frame!r} / history {history!r}: expected {FRAMES} / {HISTORIES}")
+
+    def training_frame(example: Example):
+        scene, lines = example.scene, example.centrelines
+        if frame == "sd":
+            star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
+            scene = frame_of_training_centreline(scene, lines.xy, lines.point_mask, star)
+        return scene
 
     def init(rng, example: Example, graph):
         return model.init(rng, example.scene, graph)
 
     def loss(params, example: Example, graph, rng):
         history_rng, model_rng = jax.random.split(rng)
-        scene, lines = example.scene, example.centrelines
-        if frame == "sd":
-            star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
-            scene = frame_of_training_centreline(scene, lines.xy, lines.point_mask, star)
+        scene = training_frame(example)
         return model.loss(params, model_input(scene, history, history_rng), graph, model_rng)
 
-    def evaluate(params, example: Example, graph):
-        predict = lambda s: model.apply(params, model_input(s, history), graph)  # noqa: E731
+    def fit(params, example: Example, graph):
+        scene = training_frame(example)
+        pred = model.apply(params, model_input(scene, history), graph)
+        return calibration.fit_data(pred, scene.future_xy[0], scene.future_valid[0])
+
+    def evaluate(params, example: Example, graph, temperature=1.0):
+        def predict(s):
+            pred = model.apply(params, model_input(s, history), graph)
+            if not model.calibrate_probabilities:
+                return pred
+            return calibration.temperature_scale(pred, temperature)
+
         scene, lines = example.scene, example.centrelines
         if frame == "cartesian":
             pred = predict(scene)
@@ -118,4 +139,7 @@ def predictor_task(
             pred = aggregate.greedy_sampling(c, p_c)
         return metrics.prediction_metrics(pred, scene)
 
-    return Task(name or model.name, init, loss, evaluate, model.graph_fn, model.pool_loss)
+    return Task(
+        name or model.name, init, loss, evaluate, model.graph_fn, model.pool_loss,
+        fit=fit if model.calibrate_probabilities else None,
+    )  # fmt: skip
