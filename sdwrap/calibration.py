@@ -12,8 +12,10 @@ Modern Neural Networks", ICML 2017). It uses
     p_k(T) = p_k^(1/T) / sum_j p_j^(1/T)     (= softmax(scores / T) for p = softmax(scores)),
 
 with the one parameter T fitted by maximum likelihood of the mode that was actually best (the
-min-FDE mode, the one LaneGCN's loss trains) on training scenes. It keeps the ranking, so
-minADE, minFDE, MR1 and HOR do not change. T = 1 leaves p as it is.
+min-FDE mode, the one LaneGCN's loss trains) on training scenes. It keeps the ranking of one
+prediction's modes, so its minADE, minFDE, MR1 and HOR do not change; across the N centrelines
+of the wrapper it changes p(C) p(t|C), so greedy sampling may keep other candidates. T = 1
+leaves p as it is.
 
 `temperature_scale` and `fit_data` are pure JAX; `fit_temperature` runs on the host (SciPy).
 """
