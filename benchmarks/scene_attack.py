@@ -7,6 +7,8 @@ The default rows are all of the paper's: CA, CA-SD and LaneGCN / MultiPath++ wit
 and NH variants. A learned row comes from the newest checkpoint in `<runs>/<name>`; one with no
 checkpoint is trained first with its default budget on the embedded SUMO train split
 (`--train_missing`; each takes up to about half an hour on 2 cores), or skipped with `--quick`.
+LaneGCN rows apply the temperature fitted for that checkpoint (`runs/<name>/calibration.json`,
+`sdwrap.calibration`); a trained run without one is resumed to fit it.
 
 Table I: original scenes, minADE / minFDE / ORP / MR1 / MIED, for K-hat = 6 (Cartesian models
 and the SD models with greedy sampling, GS) and K-hat = N * 6 (SD, every candidate). Table II:
