@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from sdwrap import calibration
 from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
 from sdwrap.models.base import Model
@@ -18,7 +17,7 @@ from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_accel
 from sdwrap.training import Checkpoints, TrainConfig, restore_params, train
 from sdwrap.training.data import prepared_shards
 from sdwrap.training.loop import load_calibration, restore_run
-from sdwrap.training.tasks import lane_scorer_task, model_input, predictor_task
+from sdwrap.training.tasks import calibrated_prediction, lane_scorer_task, predictor_task
 
 DEFAULT_RUNS = Path("runs")
 BASELINES = ("ca", "ca_sd")
@@ -214,9 +213,6 @@ def entry(
             )
 
     def predict(scene, graph):
-        pred = net.apply(params, model_input(scene, history), graph)
-        if net.calibrate_probabilities:
-            pred = calibration.temperature_scale(pred, temperature)
-        return pred
+        return calibrated_prediction(net, params, scene, graph, history, temperature)
 
     return Entry(display_name(name), predict, frame == "sd", net.graph_fn)

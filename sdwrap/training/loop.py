@@ -167,6 +167,23 @@ def make_evaluator(task: Task):
     return evaluate
 
 
+def _first_scenes(task: Task, reader: ShardReader, batch_size: int, max_scenes: int):
+    """(ModelBatch, keep (B,) bool) over the records of `reader` in file order, up to
+    `max_scenes` of them (0: all); `keep` is False for padding and for scenes past the limit."""
+    seen = 0
+    stream = epoch_batches(
+        reader, batch_size, shuffle=False, pad_remainder=True, graph_fn=task.graph_fn
+    )
+    for batch in stream:
+        keep = np.asarray(batch.example.mask)
+        if max_scenes:
+            keep &= np.arange(keep.size) < max_scenes - seen
+        yield batch, keep
+        seen += int(keep.sum())
+        if max_scenes and seen >= max_scenes:
+            return
+
+
 def evaluate_task(
     task: Task,
     params,
@@ -181,21 +198,12 @@ def evaluate_task(
     """Mean metrics (`metrics.summarise`) of `task.evaluate` over the records of `reader`
     (with `temperature` applied to the probabilities of a task with `fit`)."""
     evaluator = evaluator or make_evaluator(task)
-    rows, seen = [], 0
-    stream = epoch_batches(
-        reader, batch_size, shuffle=False, pad_remainder=True, graph_fn=task.graph_fn
-    )
+    rows = []
     bar = tqdm(desc=f"evaluate {task.name}", unit="scene", disable=not progress, leave=False)
-    for batch in stream:
-        keep = np.asarray(batch.example.mask)
-        if max_scenes:
-            keep &= np.arange(keep.size) < max_scenes - seen
+    for batch, keep in _first_scenes(task, reader, batch_size, max_scenes):
         values = evaluator(params, batch, temperature)
         rows.append({k: np.asarray(v)[keep] for k, v in values.items()})
-        seen += int(keep.sum())
         bar.update(int(keep.sum()))
-        if max_scenes and seen >= max_scenes:
-            break
     bar.close()
     merged = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     return metrics.summarise(merged)
@@ -222,18 +230,11 @@ def fit_task_temperature(
     if task.fit is None:
         raise ValueError(f"task {task.name!r} has no fit: its probabilities are not calibrated")
     fitter = fitter or make_fitter(task)
-    parts, seen = [], 0
-    stream = epoch_batches(
-        reader, batch_size, shuffle=False, pad_remainder=True, graph_fn=task.graph_fn
-    )
-    for batch in stream:
-        keep = np.asarray(batch.example.mask) & (np.arange(batch_size) < max_scenes - seen)
+    parts = []
+    for batch, keep in _first_scenes(task, reader, batch_size, max_scenes):
         data = jax.device_get(fitter(params, batch.example, batch.graph))
         data["ok"] = np.asarray(data["ok"]) & keep
         parts.append(data)
-        seen += int(keep.sum())
-        if seen >= max_scenes:
-            break
     stacked = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return calibration.fit_temperature(stacked)
 

@@ -86,6 +86,15 @@ def model_input(scene, history: str, rng=None):
     return scene
 
 
+def calibrated_prediction(model: Model, params, scene, graph, history: str, temperature=1.0):
+    """The prediction validation and the benchmark score: the model on its inference input
+    (`model_input`), its probabilities scaled by `temperature` if the model calibrates them."""
+    pred = model.apply(params, model_input(scene, history), graph)
+    if not model.calibrate_probabilities:
+        return pred
+    return calibration.temperature_scale(pred, temperature)
+
+
 def predictor_task(
     model: Model, *, frame: str = "cartesian", history: str = "full", prior=None, name=None
 ) -> Task:
@@ -125,10 +134,7 @@ def predictor_task(
 
     def evaluate(params, example: Example, graph, temperature=1.0):
         def predict(s):
-            pred = model.apply(params, model_input(s, history), graph)
-            if not model.calibrate_probabilities:
-                return pred
-            return calibration.temperature_scale(pred, temperature)
+            return calibrated_prediction(model, params, s, graph, history, temperature)
 
         scene, lines = example.scene, example.centrelines
         if frame == "cartesian":
