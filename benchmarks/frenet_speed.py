@@ -5,12 +5,12 @@ vertices (0.75 m spacing, a straight run then a 90 degree turn, 2 cm vertex jitt
 points per scene uniform in a 160 m x 160 m box; every point is projected onto every centreline
 of its scene (1,024,000 point-centreline projections per pass).
 
-Rows: sdwrap (packed-key fori_loop + interpolated-normal refinement, float32); a naive JAX
-formulation (vmap over points, argmin over a materialised point-segment tensor); a NumPy
-vectorised nearest-segment reference (float64, per-scene broadcasting); shapely 2's vectorised
-`line_locate_point` + interpolation. Slow baselines are timed on a subset of scenes and reported
-as rates. Errors are against the same transform in float64 (jax x64) and, for d, against the
-NumPy nearest-segment reference.
+Rows: sdwrap (packed-key fori_loop over blocks of 32 segments, then the interpolated-normal
+refinement in chunks of the points, float32); a naive JAX formulation (vmap over points, argmin
+over a materialised point-segment tensor); a NumPy vectorised nearest-segment reference (float64,
+per-scene broadcasting); shapely 2's vectorised `line_locate_point` + interpolation. Slow
+baselines are timed on a subset of scenes and reported as rates. Errors are against the same
+transform in float64 (jax x64) and, for d, against the NumPy nearest-segment reference.
 
     python benchmarks/frenet_speed.py [--scenes=64] [--points=2000] [--repeats=7]
 """
@@ -188,7 +188,7 @@ def main(_):
     base_count = nb * K * Q
     np_rate = rate(t_np, base_count)
     rows = [
-        ("sdwrap.to_frenet (packed fori + interpolated normals), f32", rate(t_fwd)),
+        ("sdwrap.to_frenet (blocked packed-key fori + chunked refinement), f32", rate(t_fwd)),
         ("  its stage 1 alone: packed-key nearest-segment search", rate(t_search)),
         ("sdwrap.from_frenet (inverse), f32", rate(t_inv)),
         ("naive JAX vmap + argmin, f32", rate(t_naive)),

@@ -15,18 +15,19 @@ projection collapses whole wedges of points onto a vertex. Before the first and 
 vertex the end segments are extended straight (linear extrapolation, constant normal).
 
 Algorithm (see ../shared/specs/frenet_performance.md for the measurements behind it):
-1. a `lax.fori_loop` over segments with a running minimum of a packed integer key (the float
-   bit pattern of the squared distance to the segment, its low ceil(log2 2S) bits replaced by a
-   tie-break rank) finds the nearest segment; the rank counts segments away from the origin's
-   segment, alternately ahead and behind, so near-ties (within a relative 2^-(23 - 9) of d^2 for
-   S = 199 in float32) resolve to the part of the line closest to the origin: the paper's
-   smallest-|s| rule, exact for uniformly resampled centrelines;
-2. on that segment and on the neighbour the point leans towards (the previous one if the point
-   is behind the normal line at the segment's first vertex, else the next; the straight
-   extensions when they are end segments) the interpolated-normal foot point is solved exactly
-   (a quadratic in lam per segment) and the nearest solution is kept, with the smallest |s|
-   among near-ties. Only if neither has a foot point (far beyond the band on the inside of a
-   tight bend) does it fall back to the nearest-segment projection.
+1. a `lax.fori_loop` over blocks of 32 segments with a running minimum of a packed integer key
+   (the float bit pattern of the squared distance to the segment, its low ceil(log2 2S) bits
+   replaced by a tie-break rank) finds the nearest segment; the rank counts segments away from
+   the origin's segment, alternately ahead and behind, so near-ties (within a relative
+   2^-(23 - 9) of d^2 for S = 199 in float32) resolve to the part of the line closest to the
+   origin: the paper's smallest-|s| rule, exact for uniformly resampled centrelines;
+2. the interpolated-normal foot point (a quadratic in lam) is solved exactly on the segment
+   whose end normals enclose the point: the nearest one, or its previous (next) one if the point
+   lies behind (beyond) the normal line at the nearest segment's first (last) vertex, the
+   straight extensions when they are end segments. Within the band that foot is the unique one.
+   Where that segment has no foot point (far beyond the band on the inside of a tight bend) it
+   falls back to the nearest-segment projection. Many points are refined in chunks of at least
+   256 (`lax.map`), so that the temporaries stay small.
 
 Beyond the band, on the inside of a bend where many parts of the line are nearly equidistant,
 float32 and float64 may pick different parts (`benchmarks/frenet_speed.py` counts them); the
@@ -55,6 +56,11 @@ from sdwrap.scene import Scene
 
 MERGE_DISTANCE_M = 1e-4
 _TINY = 1e-12
+_SEGMENTS_PER_STEP = 32
+# The refinement runs over the points in up to _MAX_CHUNKS chunks of at least _CHUNK_POINTS:
+# its temporaries then stay small (cache-resident, no fresh pages per call).
+_CHUNK_POINTS = 256
+_MAX_CHUNKS = 8
 
 
 @struct.dataclass
@@ -178,8 +184,19 @@ def _nearest_segment(frame: FrenetFrame, px, py):
         key = (jax.lax.bitcast_convert_type(ex * ex + ey * ey, key_type) & ~low) | rank[k]
         return jnp.minimum(best, key)
 
+    # One loop step handles a block of segments, so the running minimum makes one pass over
+    # memory per block instead of per segment; the last block repeats the last segment (min is
+    # idempotent), so there is no remainder loop.
+    steps = -(-num_segments // _SEGMENTS_PER_STEP)
+    block = -(-num_segments // steps)
+
+    def step(i, best):
+        for j in range(block):
+            best = body(jnp.minimum(i * block + j, num_segments - 1), best)
+        return best
+
     init = jnp.full(px.shape, jnp.iinfo(key_type).max, key_type)
-    best = jax.lax.fori_loop(0, num_segments, body, init, unroll=2)
+    best = jax.lax.fori_loop(0, steps, step, init)
     r = best & low
     return jnp.where(r % 2 == 0, k0 + r // 2, k0 - (r + 1) // 2).astype(jnp.int32)
 
@@ -209,16 +226,16 @@ class _Candidate(NamedTuple):
 
 
 def _vertex_table(frame: FrenetFrame) -> jax.Array:
-    """(M, 5) rows (x, y, nx, ny, s) so that a window of segments costs one gather."""
+    """(5, M) columns (x, y, nx, ny, s), component-major so gathered rows come out contiguous."""
     s_end = frame.seg_s0[-1:] + frame.seg_length[-1:]
     s_vertex = jnp.concatenate([frame.seg_s0, s_end])
-    return jnp.concatenate([frame.vertices, frame.normals, s_vertex[:, None]], -1)
+    return jnp.concatenate([frame.vertices.T, frame.normals.T, s_vertex[None]], 0)
 
 
 def _segment(row0, row1) -> _Segment:
-    """The segment between two vertex rows of `_vertex_table`."""
-    ax, ay, n0x, n0y, s0 = (row0[..., i] for i in range(5))
-    bx, by, n1x, n1y, s1 = (row1[..., i] for i in range(5))
+    """The segment between two (5, ...) vertex rows of `_vertex_table`."""
+    ax, ay, n0x, n0y, s0 = (row0[i] for i in range(5))
+    bx, by, n1x, n1y, s1 = (row1[i] for i in range(5))
     return _Segment(ax, ay, bx, by, n0x, n0y, n1x, n1y, s0, s1)
 
 
@@ -302,16 +319,18 @@ def _materialised_jvp(fn, primals, tangents):
 
 def _gather_rows(table, indices):
     # The indices are clipped already: skipping XLA's bounds clamp makes the gather cheaper.
-    return [table.at[i].get(mode="promise_in_bounds").T for i in indices]
+    return [table.at[:, i].get(mode="promise_in_bounds") for i in indices]
 
 
 def _refine(frame: FrenetFrame, px, py, nearest):
     """(s, d, tangent yaw) of points (P,) given their nearest segment (P,).
 
-    Candidates: the interpolated-normal foot on the nearest segment and on one neighbour (the
-    straight end extensions included: past an end, stage 1's extrapolated distance makes the end
-    segment the nearest), and only if neither has a foot point the nearest-segment projection.
-    The closest wins; among near-ties the smallest |s|.
+    The interpolated-normal foot on the segment whose end normals enclose the point: the
+    nearest segment, or its previous (next) one if the point lies behind (beyond) the normal
+    line at its first (last) vertex; the straight end extensions included (past an end, stage
+    1's extrapolated distance makes the end segment the nearest). Within the band that foot is
+    the unique one. Where the segment has no foot point (far beyond the band on the inside of a
+    tight bend), the nearest-segment projection.
     """
     table = _vertex_table(frame)
     last = frame.last_segment
@@ -321,37 +340,24 @@ def _refine(frame: FrenetFrame, px, py, nearest):
     row_a, row_b = _materialised(
         _gather_rows, trips, table, [nearest, jnp.minimum(nearest + 1, last + 1)]
     )
-    near = _segment(row_a.T, row_b.T)
-    # ... then one neighbour: the previous segment if the point lies behind the normal line at
-    # the nearest segment's first vertex, else the next. Within the band the interpolated foot
-    # is on one of these two.
-    behind = (px - near.ax) * near.n0y - (py - near.ay) * near.n0x < 0
-    k_other = jnp.where(behind, nearest - 1, nearest + 1)
+    near = _segment(row_a, row_b)
+    behind = ((px - near.ax) * near.n0y - (py - near.ay) * near.n0x < 0) & (nearest > 0)
+    beyond = ((px - near.bx) * near.n1y - (py - near.by) * near.n1x > 0) & (nearest < last)
+    beyond = beyond & ~behind
+    # ... then the one further vertex that the enclosing segment may need.
     (row_c,) = _materialised(
         _gather_rows,
         trips,
         table,
         [jnp.clip(jnp.where(behind, nearest - 1, nearest + 2), 0, last + 1)],
     )
-    other = _segment(jnp.where(behind, row_c, row_b).T, jnp.where(behind, row_a, row_c).T)
-    candidates = []
-    for seg, k in ((near, nearest), (other, k_other)):
-        cand = _interpolated_foot(seg, k, last, px, py)
-        # Rows past either end would repeat or invent a segment.
-        candidates.append(cand._replace(valid=cand.valid & (k >= 0) & (k <= last)))
-    lam_near = _orthogonal_lam(near, px, py)
-    lam = _clamp_to_segment(lam_near, nearest, last)
-    best = _straight_foot(near, px, py, lam, None)
-    best_dist = jnp.full_like(px, jnp.inf)
-    best_abs_s = jnp.full_like(px, jnp.inf)
-    for cand in candidates:
-        abs_s = jnp.abs(cand.s_abs - frame.s_origin)
-        closer = cand.dist2 < best_dist * (1 - 1e-5) - 1e-10
-        tied = (cand.dist2 <= best_dist * (1 + 1e-5) + 1e-10) & (abs_s < best_abs_s)
-        take = cand.valid & (closer | tied)
-        best = _Candidate(*(jnp.where(take, c, b) for c, b in zip(cand, best, strict=True)))
-        best_dist = jnp.where(take, cand.dist2, best_dist)
-        best_abs_s = jnp.where(take, abs_s, best_abs_s)
+    k = jnp.where(behind, nearest - 1, jnp.where(beyond, nearest + 1, nearest))
+    row_start = jnp.where(behind, row_c, jnp.where(beyond, row_b, row_a))
+    row_end = jnp.where(behind, row_a, jnp.where(beyond, row_c, row_b))
+    foot = _interpolated_foot(_segment(row_start, row_end), k, last, px, py)
+    lam = _clamp_to_segment(_orthogonal_lam(near, px, py), nearest, last)
+    fallback = _straight_foot(near, px, py, lam, None)
+    best = _Candidate(*(jnp.where(foot.valid, f, b) for f, b in zip(foot, fallback, strict=True)))
     return best.s_abs - frame.s_origin, best.d, jnp.arctan2(-best.nx, best.ny)
 
 
@@ -359,6 +365,32 @@ def _project(frame: FrenetFrame, px, py, nearest):
     """(s, d, tangent yaw) of points (P,) given their nearest segment (P,), materialised."""
     trips = jnp.minimum(nearest[0], 0) + 1
     return _materialised(_refine, trips, frame, px, py, nearest)
+
+
+def _project_in_chunks(frame: FrenetFrame, px, py, nearest):
+    """`_project` over up to 8 consecutive chunks of the points (`lax.map`).
+
+    Chunk-sized temporaries stay in cache and need no fresh pages on every call (page faults
+    were a quarter of the time of an unchunked pass). Each chunk is copied first (a
+    `_materialised` identity): without the copy XLA fuses the chunk's dynamic slice into every
+    consumer, which stops it vectorising them.
+    """
+    p = px.shape[0]
+    n = max(1, min(p // _CHUNK_POINTS, _MAX_CHUNKS))
+    if n == 1:
+        return _project(frame, px, py, nearest)
+    size = -(-p // n)
+
+    def chunked(x):
+        return jnp.pad(x, (0, n * size - p), mode="edge").reshape(n, size)
+
+    def one_chunk(chunk):
+        x, y, k = chunk
+        x, y, k = _materialised(lambda *c: c, jnp.minimum(k[0], 0) + 1, x, y, k)
+        return _project(frame, x, y, k)
+
+    out = jax.lax.map(one_chunk, (chunked(px), chunked(py), chunked(nearest)))
+    return tuple(o.reshape(-1)[:p] for o in out)
 
 
 def make_frame(centreline, mask=None, *, origin=None) -> FrenetFrame:
@@ -385,7 +417,7 @@ def make_frame(centreline, mask=None, *, origin=None) -> FrenetFrame:
     # The origin's projection: exact nearest segment over all segments (a single point).
     ox, oy = origin[None, 0], origin[None, 1]
     table = _vertex_table(frame)
-    segments = _segment(table[:-1], table[1:])
+    segments = _segment(table[:, :-1], table[:, 1:])
     last = frame.last_segment
     t = _clamp_to_segment(_orthogonal_lam(segments, ox, oy), identity, last)
     dist2 = _straight_foot(segments, ox, oy, t, None).dist2
@@ -411,7 +443,7 @@ def project(frame: FrenetFrame, points) -> tuple[jax.Array, jax.Array]:
     points = jnp.asarray(points, frame.vertices.dtype)
     px, py = points[..., 0].reshape(-1), points[..., 1].reshape(-1)
     nearest = _nearest_segment(frame, px, py)
-    s, d, yaw = _project(frame, px, py, nearest)
+    s, d, yaw = _project_in_chunks(frame, px, py, nearest)
     nan = jnp.asarray(jnp.nan, s.dtype)
     s = jnp.where(frame.valid, s, nan)
     d = jnp.where(frame.valid, d, nan)

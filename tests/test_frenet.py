@@ -167,6 +167,27 @@ def test_vmap_over_scenes_and_over_centrelines_equals_a_loop():
     assert inverse.shape == pts.shape
 
 
+def test_many_points_refined_in_chunks_equal_few_points_at_a_time():
+    """Above 512 points the refinement runs in chunks (`lax.map`), padded to equal sizes."""
+    rng = np.random.default_rng(5)
+    lines = np.stack([smooth_polyline(rng, 150) for _ in range(3)]).astype(np.float32)
+    pts = rng.uniform(-60, 90, (1999, 2)).astype(np.float32)  # 7 chunks, the last one padded
+    assert len(pts) // frenet._CHUNK_POINTS >= 2
+    chunked = np.asarray(jax.jit(jax.vmap(sdwrap.to_frenet, in_axes=(None, 0)))(pts, lines))
+    few = np.stack(
+        [
+            np.concatenate(
+                [np.asarray(to_frenet(pts[i : i + 200], line)) for i in range(0, 1999, 200)]
+            )
+            for line in lines
+        ]
+    )
+    np.testing.assert_allclose(chunked, few, atol=1e-4)
+    # The chunked path is differentiable as well.
+    grad = jax.jit(jax.grad(lambda p: jnp.sum(sdwrap.to_frenet(p, lines[0]) ** 2)))(pts)
+    assert np.all(np.isfinite(np.asarray(grad))) and np.abs(np.asarray(grad)).sum() > 0
+
+
 def test_gradients_are_finite():
     rng = np.random.default_rng(1)
     line = jnp.asarray(smooth_polyline(rng, 100), jnp.float32)
