@@ -296,25 +296,30 @@ def _orthogonal_lam(seg: _Segment, px, py):
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _materialised(fn, trips, *args):
-    """fn(*args), evaluated inside a while loop that XLA cannot remove (`trips` is always 1).
+def _materialised(fn, *args):
+    """fn(*args), evaluated in a conditional branch that XLA cannot remove.
 
     XLA:CPU fuses gathers into their elementwise consumers and concatenations into their
     producers; either turns the refinement below into scalar code (3-5x slower here). It drops
-    `optimization_barrier`s before fusion, but a loop whose trip count it cannot prove is a real
-    fusion boundary: its results are materialised. Derivatives bypass the loop (custom JVP).
+    `optimization_barrier`s before fusion, but a conditional whose predicate comes out of one
+    survives, and the results of its branch are materialised. The predicate is not batched, so
+    under vmap it stays a conditional (a batched one becomes a select of both branches; a while
+    loop with a batched trip count, the earlier barrier, cost a select copy of every result).
+    Derivatives bypass it (custom JVP).
     """
     shapes = jax.eval_shape(fn, *args)
-    init = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-    return jax.lax.fori_loop(0, trips, lambda _, acc: fn(*args), init)
+    always = jax.lax.optimization_barrier(jnp.ones((), bool))
+
+    def never(*_):
+        return jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+    return jax.lax.cond(always, fn, never, *args)
 
 
 @_materialised.defjvp
 def _materialised_jvp(fn, primals, tangents):
-    trips, *args = primals
-    _, *arg_tangents = tangents
-    out = _materialised(fn, trips, *args)
-    return out, jax.jvp(fn, tuple(args), tuple(arg_tangents))[1]
+    out = _materialised(fn, *primals)
+    return out, jax.jvp(fn, tuple(primals), tuple(tangents))[1]
 
 
 def _gather_rows(table, indices):
@@ -334,12 +339,9 @@ def _refine(frame: FrenetFrame, px, py, nearest):
     """
     table = _vertex_table(frame)
     last = frame.last_segment
-    trips = jnp.minimum(nearest[0], 0) + 1
     # Vertex rows, gathered component by component into contiguous (5, P) arrays and
     # materialised (see `_materialised`): first the nearest segment's two ...
-    row_a, row_b = _materialised(
-        _gather_rows, trips, table, [nearest, jnp.minimum(nearest + 1, last + 1)]
-    )
+    row_a, row_b = _materialised(_gather_rows, table, [nearest, jnp.minimum(nearest + 1, last + 1)])
     near = _segment(row_a, row_b)
     behind = ((px - near.ax) * near.n0y - (py - near.ay) * near.n0x < 0) & (nearest > 0)
     beyond = ((px - near.bx) * near.n1y - (py - near.by) * near.n1x > 0) & (nearest < last)
@@ -347,7 +349,6 @@ def _refine(frame: FrenetFrame, px, py, nearest):
     # ... then the one further vertex that the enclosing segment may need.
     (row_c,) = _materialised(
         _gather_rows,
-        trips,
         table,
         [jnp.clip(jnp.where(behind, nearest - 1, nearest + 2), 0, last + 1)],
     )
@@ -363,8 +364,7 @@ def _refine(frame: FrenetFrame, px, py, nearest):
 
 def _project(frame: FrenetFrame, px, py, nearest):
     """(s, d, tangent yaw) of points (P,) given their nearest segment (P,), materialised."""
-    trips = jnp.minimum(nearest[0], 0) + 1
-    return _materialised(_refine, trips, frame, px, py, nearest)
+    return _materialised(_refine, frame, px, py, nearest)
 
 
 def _project_in_chunks(frame: FrenetFrame, px, py, nearest):
@@ -386,7 +386,7 @@ def _project_in_chunks(frame: FrenetFrame, px, py, nearest):
 
     def one_chunk(chunk):
         x, y, k = chunk
-        x, y, k = _materialised(lambda *c: c, jnp.minimum(k[0], 0) + 1, x, y, k)
+        x, y, k = _materialised(lambda *c: c, x, y, k)
         return _project(frame, x, y, k)
 
     out = jax.lax.map(one_chunk, (chunked(px), chunked(py), chunked(nearest)))
