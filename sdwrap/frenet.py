@@ -27,7 +27,7 @@ Algorithm (see ../shared/specs/frenet_performance.md for the measurements behind
    straight extensions when they are end segments. Within the band that foot is the unique one.
    Where that segment has no foot point (far beyond the band on the inside of a tight bend) it
    falls back to the nearest-segment projection. Many points are refined in chunks of at least
-   256 (`lax.map`), so that the temporaries stay small.
+   256 (a `lax.fori_loop`), so that the temporaries stay small.
 
 Beyond the band, on the inside of a bend where many parts of the line are nearly equidistant,
 float32 and float64 may pick different parts (`benchmarks/frenet_speed.py` counts them); the
@@ -368,7 +368,7 @@ def _project(frame: FrenetFrame, px, py, nearest):
 
 
 def _project_in_chunks(frame: FrenetFrame, px, py, nearest):
-    """`_project` over up to 8 consecutive chunks of the points (`lax.map`).
+    """`_project` over up to 8 consecutive chunks of the points (a `lax.fori_loop`).
 
     Chunk-sized temporaries stay in cache and need no fresh pages on every call (page faults
     were a quarter of the time of an unchunked pass). Each chunk is copied first (a
@@ -380,17 +380,17 @@ def _project_in_chunks(frame: FrenetFrame, px, py, nearest):
     if n == 1:
         return _project(frame, px, py, nearest)
     size = -(-p // n)
+    padded = [jnp.pad(x, (0, n * size - p), mode="edge") for x in (px, py, nearest)]
 
-    def chunked(x):
-        return jnp.pad(x, (0, n * size - p), mode="edge").reshape(n, size)
+    def one_chunk(i, out):
+        start = i * size
+        chunk = [jax.lax.dynamic_slice_in_dim(x, start, size) for x in padded]
+        new = _project(frame, *_materialised(lambda *c: c, *chunk))
+        pairs = zip(out, new, strict=True)
+        return tuple(jax.lax.dynamic_update_slice_in_dim(o, v, start, 0) for o, v in pairs)
 
-    def one_chunk(chunk):
-        x, y, k = chunk
-        x, y, k = _materialised(lambda *c: c, x, y, k)
-        return _project(frame, x, y, k)
-
-    out = jax.lax.map(one_chunk, (chunked(px), chunked(py), chunked(nearest)))
-    return tuple(o.reshape(-1)[:p] for o in out)
+    empty = tuple(jnp.zeros(n * size, px.dtype) for _ in range(3))
+    return tuple(o[:p] for o in jax.lax.fori_loop(0, n, one_chunk, empty))
 
 
 def make_frame(centreline, mask=None, *, origin=None) -> FrenetFrame:

@@ -168,7 +168,7 @@ def test_vmap_over_scenes_and_over_centrelines_equals_a_loop():
 
 
 def test_many_points_refined_in_chunks_equal_few_points_at_a_time():
-    """Above 512 points the refinement runs in chunks (`lax.map`), padded to equal sizes."""
+    """Above 512 points the refinement runs in chunks (a loop), padded to equal sizes."""
     rng = np.random.default_rng(5)
     lines = np.stack([smooth_polyline(rng, 150) for _ in range(3)]).astype(np.float32)
     pts = rng.uniform(-60, 90, (1999, 2)).astype(np.float32)  # 7 chunks, the last one padded
