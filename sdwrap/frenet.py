@@ -339,7 +339,7 @@ def _refine(frame: FrenetFrame, px, py, nearest):
     """
     table = _vertex_table(frame)
     last = frame.last_segment
-    # Vertex rows, gathered component by component into contiguous (5, P) arrays and
+    # Vertex rows, gathered from the component-major table as contiguous (5, P) arrays and
     # materialised (see `_materialised`): first the nearest segment's two ...
     row_a, row_b = _materialised(_gather_rows, table, [nearest, jnp.minimum(nearest + 1, last + 1)])
     near = _segment(row_a, row_b)
