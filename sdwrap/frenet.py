@@ -368,7 +368,7 @@ def _project(frame: FrenetFrame, px, py, nearest):
 
 
 def _project_in_chunks(frame: FrenetFrame, px, py, nearest):
-    """`_project` over up to 8 consecutive chunks of the points (a `lax.fori_loop`).
+    """`_project` over up to `_MAX_CHUNKS` consecutive chunks of the points (a `lax.fori_loop`).
 
     Chunk-sized temporaries stay in cache and need no fresh pages on every call (page faults
     were a quarter of the time of an unchunked pass). Each chunk is copied first (a
