@@ -208,7 +208,7 @@ greedy_nms = jax.jit(ag.greedy_nms, static_argnames=("k_hat", "fill"))
 @settings(max_examples=150, deadline=None)
 @given(
     endpoints=hnp.arrays(np.float32, (P, 2), elements=st.sampled_from(GRID)),
-    scores=hnp.arrays(np.float32, P, elements=st.sampled_from([0.0, 0.1, 0.25, 0.5, 1.0])),
+    scores=hnp.arrays(np.float32, P, elements=st.sampled_from([0.0, 0.125, 0.25, 0.5, 1.0])),
     eligible=hnp.arrays(bool, P),
     radius=st.sampled_from([0.0, 0.5, 1.0, 1.5, 2.5]),
     fill=st.booleans(),
