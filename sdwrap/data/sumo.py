@@ -94,7 +94,7 @@ from sdwrap.data.sumo_networks import (
 )
 from sdwrap.scene import AgentType, Lane, Scenario
 
-GENERATOR_VERSION = 2  # bump with every change that alters the generated data
+GENERATOR_VERSION = 3  # bump with every change that alters the generated data
 SPLITS = ("train", "val", "test")
 CATEGORIES = ("turn", "curve", "lane_change", "junction_straight", "straight")
 DT_S = 0.1

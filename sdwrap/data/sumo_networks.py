@@ -25,8 +25,9 @@ edges entering one; `trip_pairs` lists the (source, sink) edge pairs of the rand
 
 `read_network_map` turns a `.net.xml` into `sdwrap.scene.Lane`s (normal and internal lanes,
 successors through the `via` internal lanes of every connection, predecessors, left/right
-neighbours on the same edge, widths) and the drivable area (lanes buffered by half their width
-plus the junction shapes, `shapely.unary_union`).
+neighbours on the same edge, widths) and the drivable area: the road surface, i.e. the lanes
+buffered by half their width plus the junction shapes (`shapely.unary_union`), widened outward
+by a shoulder of `SHOULDER_M` (real maps pave beyond the outermost lane line).
 """
 
 from __future__ import annotations
@@ -52,6 +53,15 @@ _ARC_STEP_M = 4.0
 _MIN_DISTINCT_M = 1e-3  # a lane shape needs two points this far apart
 _AREA_MARGIN_M = 0.05  # lane polygons overlap their neighbours by this much
 _MIN_HOLE_M2 = 1.0  # smaller holes in the drivable area are cracks between polygons
+# The road surface beyond the outermost lane boundary (gutter, curb-side parking): measured on
+# the Argoverse 2 maps in shared/data/av2 by rays to the right of the rightmost lanes, from the
+# lane boundary to the drivable-area boundary (`python benchmarks/drivable_area.py`, 968 rays):
+# the curb is at the lane line on most of the kerb (median 0.17 m) and a parking strip of 2-3 m
+# on a fifth (p90 2.5 m); one width for that mixture, the mean 0.8 m, keeps the paved area
+# beside the lanes. (CommonRoad's NGSIM maps have none: their drivable area is the lanelets.)
+# Buffering the whole area by it closes only gaps narrower than twice this, so city blocks,
+# ramp gores and the strip between divided carriageways stay holes.
+SHOULDER_M = 0.8
 
 
 def sumo_binary(name: str) -> str:
@@ -682,7 +692,7 @@ class NetworkMap:
     """The map of one network.
 
     lanes: lane id -> `Lane` (SUMO lane ids; internal lanes start with ':');
-    drivable_area: union of the lane polygons and the junction shapes;
+    drivable_area: union of the lane polygons and the junction shapes, widened by a shoulder;
     lane_edge, lane_index: the SUMO edge and index of every lane (index 0 is the rightmost);
     intersections: junction ids with 3 or more neighbour junctions;
     bypassed_lanes: degenerate internal lanes (shorter than 1 mm) replaced by direct links.
@@ -737,8 +747,10 @@ def junction_of(lane_id: str) -> str | None:
     return lane_id[1:].rsplit("_", 2)[0]
 
 
-def read_network_map(net_path: Path) -> NetworkMap:
-    """Lanes (normal and internal), their links and widths, and the drivable area of a net."""
+def read_network_map(net_path: Path, *, shoulder_m: float = SHOULDER_M) -> NetworkMap:
+    """Lanes (normal and internal), their links and widths, and the drivable area of a net:
+    the lane and junction polygons widened by `shoulder_m` (0: the lanes alone, as up to
+    `sumo.GENERATOR_VERSION` 2)."""
     root = ET.parse(net_path).getroot()
     shapes: dict[str, np.ndarray] = {}
     widths: dict[str, float] = {}
@@ -822,4 +834,16 @@ def read_network_map(net_path: Path) -> NetworkMap:
             polygons.extend(_polygons(shapely.make_valid(shapely.Polygon(ring))))
     area = shapely.simplify(shapely.unary_union(polygons), 0.02, preserve_topology=True)
     area = shapely.unary_union([_fill_slivers(p) for p in _polygons(area)])
+    if shoulder_m > 0:
+        area = road_surface(area, shoulder_m)
     return NetworkMap(lanes, area, lane_edge, lane_index, intersections, bypassed)
+
+
+def road_surface(lane_area: shapely.Geometry, shoulder_m: float) -> shapely.Geometry:
+    """The lane area widened outward by `shoulder_m` all round: a shoulder beside the outermost
+    lanes and at the junction corners; holes (blocks, gaps between roads) shrink by as much."""
+    # Mitre joins keep the corners and the vertex count (round joins would add arcs, and
+    # boundary edges are a budget of `SceneConfig`); the limit bevels very sharp corners.
+    area = shapely.buffer(lane_area, shoulder_m, join_style="mitre", mitre_limit=2.0)
+    area = shapely.simplify(area, 0.02, preserve_topology=True)
+    return shapely.unary_union([_fill_slivers(p) for p in _polygons(area)])

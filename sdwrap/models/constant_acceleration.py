@@ -18,10 +18,11 @@ Direction (`ConstantAccelerationConfig.direction`): "velocity" drives along the 
 mean velocity (CA, the best Cartesian estimate); "frame_x" along the x axis of the frame the
 scene is in, from the TV's current position. In the TV frame that is the TV's recorded heading;
 in a Frenet frame it is along the centreline with the lateral offset d kept, which is what
-CA-SD means ("the same accelerations along each centreline"). Measured on 500 SUMO val scenes:
-CA with "velocity" has minADE 2.95 m, ORP 40.2% (with "frame_x" 3.28 m, 51.4%: the recorded
-heading is noisier); CA-SD with "frame_x" 0.90 m, 0.1% (with "velocity" 1.13 m, 7.5%: the noise
-of the relative heading becomes a lateral drift off the lane).
+CA-SD means ("the same accelerations along each centreline"). Measured on 500 SUMO val scenes
+(generator version 2, lanes without a shoulder): CA with "velocity" has minADE 2.95 m, ORP 40.2%
+(with "frame_x" 3.28 m, 51.4%: the recorded heading is noisier); CA-SD with "frame_x" 0.90 m,
+0.1% (with "velocity" 1.13 m, 7.5%: the noise of the relative heading becomes a lateral drift
+off the lane). `benchmarks/drivable_area.py` measures ORP on the current road surface.
 """
 
 from __future__ import annotations
