@@ -233,3 +233,16 @@ def test_the_graph_cache_returns_each_scene_its_own_graph(readers):
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
             np.testing.assert_array_equal(a, b)
     assert len(cache) == 2  # full: later graphs are built, not stored
+
+
+def test_sumo_shards_are_keyed_by_the_generator(monkeypatch, tmp_path):
+    """A new SUMO generator (GENERATOR_VERSION) must not be served the shards of the old one."""
+    from sdwrap.data import sumo
+    from sdwrap.training.data import shard_directory
+
+    monkeypatch.setenv("SDWRAP_CACHE", str(tmp_path))
+    before = shard_directory("sumo:", "val")
+    assert before == shard_directory("sumo:", "val") and before.parent == tmp_path / "shards"
+    monkeypatch.setattr(sumo, "GENERATOR_VERSION", sumo.GENERATOR_VERSION + 1)
+    assert shard_directory("sumo:", "val") != before
+    assert shard_directory("sumo:", "train") != shard_directory("sumo:", "val")

@@ -48,6 +48,32 @@ def parse_data(data: str) -> tuple[str, str]:
     return source, path
 
 
+def shard_directory(
+    data: str,
+    split: str = "train",
+    *,
+    scene_config: SceneConfig = SceneConfig(),
+    centreline_config: CentrelineConfig = CentrelineConfig(),
+    max_scenarios: int = 0,
+) -> Path:
+    """Where `prepared_shards` caches `data` ('SOURCE:PATH'). The key covers the source, path,
+    split, `max_scenarios`, the shard config hash and, for the generated SUMO data, the
+    generator's own hash (`sumo.config_hash`: its config, `GENERATOR_VERSION` and the SUMO
+    version), so a changed setting or generator gives a new directory."""
+    source, path = parse_data(data)
+    options = {"split": split} if source == "sumo" else {}
+    config_hash = shards.config_hash(scene_config, centreline_config, shards.MixConfig())
+    key = [source, str(Path(path).resolve()) if path else "", options, max_scenarios, config_hash]
+    if source == "sumo":
+        from sdwrap.data import sumo  # SUMO is only needed for the generated source
+
+        # Without it, shards built by an older generator would be served after a change.
+        key.append(sumo.config_hash(sumo.SumoConfig()))
+    digest = hashlib.sha256(json.dumps(key).encode()).hexdigest()[:16]
+    tag = f"{source}-{split}" if source == "sumo" else source
+    return cache_root() / "shards" / f"{tag}-{digest}"
+
+
 def prepared_shards(
     data: str,
     split: str = "train",
@@ -58,21 +84,16 @@ def prepared_shards(
     workers: int = 2,
     progress: bool = True,
 ) -> Path:
-    """The shard directory of `data` ('SOURCE:PATH'), preprocessed on first use and cached.
-
-    `split` selects the SUMO split (other sources are read whole). The cache key covers the
-    source, path, split, `max_scenarios` and the shard config hash, so a changed setting gives a
-    new directory. A directory without a manifest (an interrupted run) is rebuilt.
+    """The shard directory of `data` ('SOURCE:PATH', see `shard_directory`), preprocessed on
+    first use and cached. `split` selects the SUMO split (other sources are read whole). A
+    directory without a manifest (an interrupted run) is rebuilt.
     """
     source, path = parse_data(data)
     options = {"split": split} if source == "sumo" else {}
-    config_hash = shards.config_hash(scene_config, centreline_config, shards.MixConfig())
-    key = json.dumps(
-        [source, str(Path(path).resolve()) if path else "", options, max_scenarios, config_hash]
-    )
-    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    tag = f"{source}-{split}" if source == "sumo" else source
-    directory = cache_root() / "shards" / f"{tag}-{digest}"
+    directory = shard_directory(
+        data, split, scene_config=scene_config, centreline_config=centreline_config,
+        max_scenarios=max_scenarios,
+    )  # fmt: skip
     if (directory / "manifest.json").exists():
         return directory
     shards.preprocess(
