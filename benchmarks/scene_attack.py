@@ -25,6 +25,7 @@ original and the three perturbations) and qualitative.png (predictions on it).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import time
@@ -127,7 +128,8 @@ def main(argv):
     parts = [
         f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s "
         f"({jax.device_count()} {jax.default_backend()} device(s)); lane prior: "
-        f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}"
+        f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}. "
+        f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
     ]
     main_results = _select(results, ("gs", "up_all", benchmark.CARTESIAN))
     if FLAGS.table in ("main", "all"):
@@ -158,7 +160,7 @@ def main(argv):
 
 def _select(results: benchmark.Results, variants) -> benchmark.Results:
     keep = {e: tuple(v for v in vs if v in variants) for e, vs in results.variants.items()}
-    return benchmark.Results(results.values, keep, results.num_scenes, results.lane_prior)
+    return dataclasses.replace(results, variants=keep)
 
 
 if __name__ == "__main__":

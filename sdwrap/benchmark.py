@@ -43,6 +43,8 @@ ORIGINAL = "original"
 CARTESIAN = "-"
 # Metrics whose worst case is their maximum over powers; the others are averaged.
 WORST_IS_MAX = ("min_ade", "ade_at_min_fde", "min_fde", "mr1", "orp", "sor", "hor")
+# Metrics of the most probable mode alone: undefined for an entry whose modes are not ranked.
+TOP1_METRICS = ("mr1_pct", "sor_pct", "hor_pct")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,12 +52,16 @@ class Entry:
     """One model row group. predict(scene, graph) -> `Prediction` for one scene in any frame;
     wrapped: run through the Frenet wrapper (an SD model) or directly (Cartesian);
     graph_fn: the model's host-side graph of a numpy scene (frame independent, so the original
-    scene's graph serves its perturbed versions: a shear keeps the lane topology)."""
+    scene's graph serves its perturbed versions: a shear keeps the lane topology);
+    ranked: whether its mode probabilities rank its modes. CA's six modes weigh the same, so its
+    "most probable mode" is a tie-break, and the top-1 metrics (MR1, SOR, HOR) are not reported
+    for it (the paper prints no MR1 for CA)."""
 
     name: str
     predict: Callable[[Scene, Any], Prediction]
     wrapped: bool
     graph_fn: Callable = no_graph
+    ranked: bool = True
 
 
 Prior = Callable[[Scene, Centrelines], jax.Array]
@@ -154,11 +160,12 @@ class Results:
     variants: dict[str, tuple[str, ...]]
     num_scenes: int
     lane_prior: bool
+    unranked: frozenset[str] = frozenset()
 
     def summary(self, entry: str, variant: str, setting: str, reduce: str = "worst"):
         """Table numbers (`metrics.summarise` units) of one cell; `reduce` over the powers of an
         attack: 'worst' (per metric, the max over powers for errors and off-road rates, the
-        mean for MIED) or 'mean'."""
+        mean for MIED) or 'mean'. The top-1 metrics of an unranked entry are None."""
         values = self.values[(entry, variant, setting)]
         if setting != ORIGINAL:
             values = {
@@ -169,7 +176,10 @@ class Results:
                 )
                 for k, v in values.items()
             }
-        return metrics.summarise(values)
+        summary: dict[str, float | None] = metrics.summarise(values)
+        if entry in self.unranked:
+            summary.update(dict.fromkeys(TOP1_METRICS))
+        return summary
 
 
 def run(
@@ -202,7 +212,7 @@ def run(
             keep = np.asarray(batch.example.mask)
             b = keep.size
             scenes, lines = batch.example.scene, batch.example.centrelines
-            graphs = {e.name: _graphs(e, scenes, b) for e in entries}
+            graphs = {e.name: batch_graphs(e, scenes, b) for e in entries}
             for e in entries:
                 original, _ = steps[e.name]
                 out = original(scenes, lines, graphs[e.name])
@@ -236,7 +246,8 @@ def run(
         for key, parts in rows.items()
     }
     used = {e.name: (CARTESIAN,) if not e.wrapped else tuple(variants) for e in entries}
-    return Results(values, used, count, prior is not None)
+    unranked = frozenset(e.name for e in entries if not e.ranked)
+    return Results(values, used, count, prior is not None, unranked)
 
 
 def _flatten_powers(x) -> np.ndarray:
@@ -245,7 +256,8 @@ def _flatten_powers(x) -> np.ndarray:
     return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
 
 
-def _graphs(entry: Entry, scenes, b: int):
+def batch_graphs(entry: Entry, scenes, b: int):
+    """The stacked host-side graphs of a batch of `b` scenes (None for a graph-free model)."""
     if entry.graph_fn is no_graph:
         return None
     return stack_graphs([entry.graph_fn(s) for s in _unstack(jax.tree.map(np.asarray, scenes), b)])
@@ -280,6 +292,13 @@ def variant_label(variant: str, lane_prior: bool) -> tuple[str, str]:
     return label, k_hat
 
 
+def _cell(summary: dict[str, float | None], key: str) -> str:
+    value = summary[key]
+    if value is None:
+        return "-"
+    return f"{value:.3f}" if key.endswith("_m") else f"{value:.1f}"
+
+
 def _cells(results: Results):
     for entry, variants in results.variants.items():
         for v in variants:
@@ -293,8 +312,7 @@ def table_original(results: Results) -> tuple[list[str], list[list[str]]]:
     for entry, v in _cells(results):
         s = results.summary(entry, v, ORIGINAL)
         label, k_hat = variant_label(v, results.lane_prior)
-        body.append([entry, label, k_hat, *(f"{s[k]:.3f}" if k.endswith("_m") else
-                                            f"{s[k]:.1f}" for k, _ in TABLE1_METRICS)])  # fmt: skip
+        body.append([entry, label, k_hat, *(_cell(s, k) for k, _ in TABLE1_METRICS)])
     return header, body
 
 
@@ -310,7 +328,7 @@ def table_attacks(results: Results, reduce: str = "worst") -> tuple[list[str], l
                variant_label(v, results.lane_prior)[1]]  # fmt: skip
         for a in attacks:
             s = results.summary(entry, v, a, reduce)
-            row += [f"{s['min_ade_m']:.3f}", f"{s['orp_pct']:.1f}", f"{s['mr1_pct']:.1f}"]
+            row += [_cell(s, k) for k, _ in TABLE2_METRICS]
         body.append(row)
     return header, body
 

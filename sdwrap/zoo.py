@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
@@ -181,6 +182,52 @@ def train_named(
     return out, val_reader, prior
 
 
+@dataclasses.dataclass(frozen=True)
+class Restored:
+    """A named predictor from its newest good checkpoint: the model, its parameters and the
+    fitted temperature (1.0 for a model that does not calibrate), with its frame and history."""
+
+    name: str
+    net: Model
+    params: Any
+    temperature: float
+    frame: str
+    history: str
+
+    def predict(self, scene, graph):
+        """The prediction the benchmark scores, in whatever frame `scene` is in."""
+        return calibrated_prediction(
+            self.net, self.params, scene, graph, self.history, self.temperature
+        )
+
+
+def restored(
+    name: str,
+    reader: ShardReader,
+    runs: str | Path = DEFAULT_RUNS,
+    config: str = "small",
+    workdir: str | Path | None = None,
+) -> Restored:
+    """A learned predictor from the newest good checkpoint in `workdir` (default
+    `<runs>/<name>`); FileNotFoundError without a checkpoint or its calibration."""
+    family, frame, history = split_name(name)
+    net = model(family, config)
+    workdir = Path(workdir) if workdir else run_dir(name, runs)
+    found = restore_run(task(name, config), reader, workdir, train_config(name, config))
+    if found is None:
+        raise FileNotFoundError(f"{name} has no checkpoint in {workdir}; train it")
+    step, params = found
+    temperature = 1.0
+    if net.calibrate_probabilities:
+        temperature = load_calibration(workdir, step)
+        if temperature is None:
+            raise FileNotFoundError(
+                f"{workdir}: no calibration for checkpoint {step}; fit it with "
+                f"`python experiments/train.py --model={name} --resume`"
+            )
+    return Restored(name, net, params, temperature, frame, history)
+
+
 def entry(
     name: str,
     reader: ShardReader,
@@ -191,28 +238,13 @@ def entry(
     """The benchmark `Entry` of a named model (learned ones from the newest checkpoint in
     `workdir`, by default `<runs>/<name>`)."""
     if name == "ca":
-        return Entry(DISPLAY[name], lambda scene, graph: constant_acceleration(scene), False)
+        return Entry(
+            DISPLAY[name], lambda scene, graph: constant_acceleration(scene), False, ranked=False
+        )
     if name == "ca_sd":
         return Entry(
-            DISPLAY[name], lambda scene, graph: constant_acceleration(scene, ALONG_CENTRELINE), True
-        )
-    family, frame, history = split_name(name)
-    net = model(family, config)
-    workdir = Path(workdir) if workdir else run_dir(name, runs)
-    restored = restore_run(task(name, config), reader, workdir, train_config(name, config))
-    if restored is None:
-        raise FileNotFoundError(f"{name} has no checkpoint in {workdir}; train it")
-    step, params = restored
-    temperature = 1.0
-    if net.calibrate_probabilities:
-        temperature = load_calibration(workdir, step)
-        if temperature is None:
-            raise FileNotFoundError(
-                f"{workdir}: no calibration for checkpoint {step}; fit it with "
-                f"`python experiments/train.py --model={name} --resume`"
-            )
-
-    def predict(scene, graph):
-        return calibrated_prediction(net, params, scene, graph, history, temperature)
-
-    return Entry(display_name(name), predict, frame == "sd", net.graph_fn)
+            DISPLAY[name], lambda scene, graph: constant_acceleration(scene, ALONG_CENTRELINE),
+            True, ranked=False,
+        )  # fmt: skip
+    r = restored(name, reader, runs, config, workdir)
+    return Entry(display_name(name), r.predict, r.frame == "sd", r.net.graph_fn)

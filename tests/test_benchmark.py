@@ -1,6 +1,7 @@
 """The scene-attack benchmark: per-power results match a direct computation, the reductions are
 the ones documented, and the script runs end to end on the real Argoverse 2 sample."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -73,6 +74,26 @@ def test_worst_case_is_the_max_over_powers_and_mied_is_averaged(smooth_turn_resu
                                         "scorer))", "CA-SD (uniform / all)"]  # fmt: skip
 
 
+def test_rows_without_ranked_modes_print_no_top1_metrics(smooth_turn_results):
+    """CA's six modes weigh the same: its MR1 would be that of a tie-break, so the tables print
+    '-' and the records hold None; a ranked row keeps its numbers."""
+    results, _ = smooth_turn_results
+    results = dataclasses.replace(results, unranked=frozenset({"CA"}))
+    header, body = benchmark.table_original(results)
+    mr1 = header.index("MR1 [%]")
+    rows = {(row[0], row[1]): row for row in body}
+    assert rows[("CA", "-")][mr1] == "-"
+    assert rows[("CA-SD", "uniform / all")][mr1] != "-"
+    float(rows[("CA-SD", "uniform / all")][mr1])
+    _, attacks = benchmark.table_attacks(results)
+    assert attacks[0][0] == "CA" and attacks[0][-1] == "-" and attacks[1][-1] != "-"
+    records = benchmark.records_of(results)
+    ca = [r for r in records if r["model"] == "CA"]
+    assert ca and all(r["mr1_pct"] is None and r["hor_pct"] is None for r in ca)
+    assert all(r["orp_pct"] is not None for r in ca)
+    assert all(r["mr1_pct"] is not None for r in records if r["model"] == "CA-SD")
+
+
 @pytest.mark.skipif(not AV2_SAMPLE.exists(), reason="AV2 sample not available")
 def test_the_script_on_the_argoverse_2_sample_keeps_ca_sd_on_the_road(tmp_path):
     """End to end: shards, perturbations, centreline search on the perturbed maps, tables, CSV,
@@ -98,6 +119,7 @@ def test_the_script_on_the_argoverse_2_sample_keeps_ca_sd_on_the_road(tmp_path):
         (row,) = [r for r in rows if (r["model"], r["variant"], r["setting"], r["reduce"]) == key]
         return row["orp_pct"]
 
+    assert all(r["mr1_pct"] is None for r in rows if r["model"] in ("CA", "CA-SD"))
     for setting in attack.ATTACKS:
         assert orp("CA", "-", setting) > 0
         assert orp("CA-SD", "gs", setting) <= 0.1 * orp("CA", "-", setting)

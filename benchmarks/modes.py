@@ -1,0 +1,154 @@
+"""Which modes of each row win, and whether its probabilities rank them.
+
+    python benchmarks/modes.py [--models=mpp,mpp_sd,...] [--max_scenes=500] [--data=sumo:]
+
+For every row, on the first `--max_scenes` scenes of the split, two views:
+  model   the predictor's own K modes in its training frame (the TV frame for a Cartesian row,
+          the frame of the ground-truth centreline C* for an SD row), i.e. its anchors / heads;
+  output  what the benchmark scores: the Cartesian prediction, or an SD row's K-hat = 6 after
+          greedy sampling over its N x K candidates with the lane scorer's prior.
+Per view: how often each mode is the min-FDE mode, the mean endpoint-error rank of the most
+probable mode (0 = best, random = 2.5 for six modes), the mean correlation between a mode's
+probability and its path length, the mean sorted probabilities, and each mode's endpoint mean
+and spread (x ahead, y to the left [m]). Rows without a checkpoint are skipped with a note.
+Writes <output_dir>/modes.md and modes.json.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import numpy as np
+from absl import app, flags
+
+from sdwrap import benchmark, zoo
+from sdwrap.centrelines import training_centreline
+from sdwrap.data.shards import ShardReader
+from sdwrap.diagnostics import mode_diagnostics, summarise_modes
+from sdwrap.training.data import epoch_batches, prepared_shards
+from sdwrap.wrapper import frame_of_training_centreline
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("models", list(zoo.BASELINES + zoo.PREDICTORS), "rows")
+flags.DEFINE_string("data", "sumo:", "SOURCE:PATH (default: embedded SUMO)")
+flags.DEFINE_string("split", "val", "split of the embedded SUMO data")
+flags.DEFINE_integer("max_scenes", 500, "scenes (0: all)")
+flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch")
+flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
+flags.DEFINE_string("output_dir", "results/modes", "modes.md and modes.json")
+
+
+def _model_view(r: zoo.Restored):
+    def one(scene, lines, graph):
+        if r.frame == "sd":
+            star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
+            scene = frame_of_training_centreline(scene, lines.xy, lines.point_mask, star)
+        return mode_diagnostics(r.predict(scene, graph), scene)
+
+    return jax.jit(jax.vmap(one))
+
+
+def _output_view(entry: benchmark.Entry, prior):
+    variant = "gs" if entry.wrapped else benchmark.CARTESIAN
+
+    def one(scene, lines, graph):
+        pred = benchmark.predictions(entry, (variant,), prior, scene, lines, graph)[variant]
+        return mode_diagnostics(pred, scene)
+
+    return jax.jit(jax.vmap(one))
+
+
+def _collect(steps, entry, reader, scenes: int) -> dict[str, dict[str, np.ndarray]]:
+    size = min(FLAGS.batch_size, scenes)
+    batches = epoch_batches(reader, size, shuffle=False, pad_remainder=True)
+    parts: dict[str, list[dict[str, np.ndarray]]] = {view: [] for view in steps}
+    for i, batch in enumerate(batches):
+        if i >= math.ceil(scenes / size):
+            break
+        keep = np.asarray(batch.example.mask)
+        ex = batch.example
+        graph = benchmark.batch_graphs(entry, ex.scene, keep.size)
+        for view, step in steps.items():
+            out = step(ex.scene, ex.centrelines, graph)
+            parts[view].append({k: np.asarray(v)[keep] for k, v in out.items()})
+    return {
+        view: {k: np.concatenate([p[k] for p in ps]) for k in ps[0]} for view, ps in parts.items()
+    }
+
+
+def _fmt(values, digits=2) -> str:
+    return " / ".join(f"{v:.{digits}f}" for v in np.ravel(values))
+
+
+def main(argv):
+    del argv
+    reader = ShardReader(prepared_shards(FLAGS.data, FLAGS.split))
+    scenes = min(len(reader), FLAGS.max_scenes) if FLAGS.max_scenes else len(reader)
+    wants_sd = any(n.endswith("_sd") for n in FLAGS.models)
+    prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None
+    summary_rows, detail, records, skipped = [], [], [], []
+    for name in FLAGS.models:
+        try:
+            entry = zoo.entry(name, reader, FLAGS.runs)
+        except FileNotFoundError as error:
+            skipped.append(f"{name}: {error}")
+            continue
+        steps = {"output": _output_view(entry, prior)}
+        if name in zoo.PREDICTORS:
+            steps = {"model": _model_view(zoo.restored(name, reader, FLAGS.runs)), **steps}
+        for view, values in _collect(steps, entry, reader, scenes).items():
+            s = summarise_modes(values)
+            records.append({"model": entry.name, "view": view, **jax.tree.map(
+                lambda x: np.asarray(x).tolist(), s)})  # fmt: skip
+            ranked = entry.ranked
+            summary_rows.append([
+                entry.name, view, str(s["scenes"]), _fmt(100 * s["win_share"], 1),
+                f"{100 * np.min(s['win_share']):.1f}",
+                f"{s['top1_rank']:.2f}" if ranked else "-",
+                f"{s['prob_travel_corr']:.2f}" if ranked else "-",
+                _fmt(s["sorted_probability"][:3]) if ranked else "-",
+            ])  # fmt: skip
+            for k in range(len(s["win_share"])):
+                detail.append([entry.name, view, str(k), f"{100 * s['win_share'][k]:.1f}",
+                               _fmt(s["endpoint_mean"][k], 1), _fmt(s["endpoint_std"][k], 1),
+                               f"{s['mean_probability'][k]:.3f}"])  # fmt: skip
+    where = f"{FLAGS.data} {FLAGS.split}" if FLAGS.data.startswith("sumo") else FLAGS.data
+    parts = [
+        f"# Modes on {scenes} scenes of {where}",
+        "win share: % of scenes in which each mode (0..K-1) is the min-FDE mode; top-1 rank: "
+        "the most probable mode's endpoint-error rank (0 = best; random 2.5); corr: mean "
+        "per-scene correlation of probability and path length; '-': no ranking probabilities.",
+        benchmark.markdown(
+            [
+                "Model",
+                "view",
+                "scenes",
+                "win share per mode [%]",
+                "least [%]",
+                "top-1 rank",
+                "corr(p, length)",
+                "top-3 mean sorted p",
+            ],  # fmt: skip
+            summary_rows,
+        ),
+        "## Per mode: endpoint mean and spread (x ahead, y left) [m]",
+        benchmark.markdown(
+            ["Model", "view", "mode", "win [%]", "endpoint mean", "endpoint std", "mean p"],
+            detail,
+        ),
+    ]
+    if skipped:
+        parts.append("Skipped (no checkpoint):\n" + "\n".join(f"- {s}" for s in skipped))
+    text = "\n\n".join(parts)
+    print(text)
+    out = Path(FLAGS.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "modes.md").write_text(text + "\n")
+    (out / "modes.json").write_text(json.dumps(records, indent=2))
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,94 @@
+"""Mode diagnostics: which of a predictor's K modes are useful, and whether its probabilities rank
+them. Pure, jittable functions of one `Prediction` and its `Scene` (vmap over scenes);
+`summarise_modes` turns a stack of their results into per-mode numbers on the host.
+
+The numbers behind the "modes" questions of the benchmark: a mode that is never the min-FDE mode
+is dead weight; a most probable mode whose endpoint-error rank averages near (K - 1) / 2 means
+the probabilities carry no information about which mode is right (MR1 then tracks a random
+mode); a probability that correlates with the distance a mode travels means the weights
+encode speed, not correctness.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sdwrap import metrics
+from sdwrap.scene import Prediction, Scene
+
+
+def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Array]:
+    """Per-scene mode facts of the TV (agent 0).
+
+    Returns:
+      'winner' () int32: the valid mode of least FDE (-1 without ground truth or valid mode);
+      'top1_rank' () float: how many valid modes have a strictly smaller FDE than the most
+        probable mode (0 = it is the best; NaN where undefined);
+      'fde' (K,): each mode's FDE at the last valid ground-truth step (inf for masked modes);
+      'endpoint' (K, 2): each mode's last waypoint; 'travel' (K,): its path length [m];
+      'probability' (K,): renormalised over the valid modes; 'mode_mask' (K,).
+    """
+    traj = jnp.asarray(prediction.trajectories, jnp.float32)
+    mask = jnp.asarray(prediction.mode_mask).astype(bool)
+    _, fde, defined = metrics._mode_errors(traj, scene.future_xy[0], scene.future_valid[0], mask)
+    fde = jnp.where(mask, fde, jnp.inf)
+    defined = defined & jnp.any(mask)
+    one_hot, _ = metrics.top1_mode(prediction.probabilities, mask)
+    top_fde = jnp.sum(jnp.where(one_hot, fde, 0.0))
+    rank = jnp.sum(mask & (fde < top_fde)).astype(jnp.float32)
+    steps = jnp.linalg.norm(jnp.diff(traj, axis=-2), axis=-1)
+    start = jnp.linalg.norm(traj[:, 0], axis=-1)  # from the TV's current position (origin)
+    return {
+        "winner": jnp.where(defined, jnp.argmin(fde), -1).astype(jnp.int32),
+        "top1_rank": jnp.where(defined, rank, jnp.nan),
+        "fde": fde,
+        "endpoint": traj[:, -1],
+        "travel": start + jnp.sum(steps, axis=-1),
+        "probability": metrics.renormalise_probabilities(prediction.probabilities, mask),
+        "mode_mask": mask,
+    }
+
+
+def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
+    """Host-side summary of stacked `mode_diagnostics` results (leading axis: scenes).
+
+    Returns: 'scenes' (with a winner); 'win_share' (K,) the share of those scenes in which each
+    mode is the min-FDE mode; 'endpoint_mean' / 'endpoint_std' (K, 2) of each mode's endpoint;
+    'mean_probability' (K,); 'sorted_probability' (K,) the mean of each scene's probabilities
+    sorted high to low (near-equal rows: the weights hardly depend on the scene);
+    'top1_rank' its mean (random ranking: (K - 1) / 2); 'prob_travel_corr' the mean over scenes
+    of the Pearson correlation between the modes' probabilities and their path lengths.
+    """
+    winner = np.asarray(values["winner"])
+    mask = np.asarray(values["mode_mask"])
+    k = mask.shape[-1]
+    have = winner >= 0
+    scenes = int(have.sum())
+    win_share = np.bincount(winner[have], minlength=k)[:k] / max(scenes, 1)
+    endpoint = np.where(mask[..., None], np.asarray(values["endpoint"]), np.nan)
+    p = np.where(mask, np.asarray(values["probability"]), np.nan)
+    travel = np.where(mask, np.asarray(values["travel"]), np.nan)
+    return {
+        "scenes": scenes,
+        "win_share": win_share,
+        "endpoint_mean": np.nanmean(endpoint[have], axis=0),
+        "endpoint_std": np.nanstd(endpoint[have], axis=0),
+        "mean_probability": np.nanmean(p[have], axis=0),
+        "sorted_probability": np.nanmean(-np.sort(-np.nan_to_num(p[have], nan=-1.0)), axis=0),
+        "top1_rank": float(np.nanmean(np.asarray(values["top1_rank"])[have])),
+        "prob_travel_corr": _mean_row_correlation(p[have], travel[have]),
+    }
+
+
+def _mean_row_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean over rows of the Pearson correlation of a[i] and b[i] over their finite entries;
+    rows where either is constant are left out."""
+    values = []
+    for x, y in zip(a, b, strict=True):
+        keep = np.isfinite(x) & np.isfinite(y)
+        x, y = x[keep], y[keep]
+        if x.size >= 2 and np.std(x) > 1e-9 and np.std(y) > 1e-9:
+            values.append(np.corrcoef(x, y)[0, 1])
+    return float(np.mean(values)) if values else float("nan")
