@@ -50,6 +50,9 @@ flags.DEFINE_float("learning_rate", 0.0, "base learning rate (0: the model's def
 flags.DEFINE_string("workdir", "", "checkpoints and logs (default: runs/<model>)")
 flags.DEFINE_bool("resume", False, "continue the run in --workdir from its newest checkpoint")
 flags.DEFINE_integer("max_steps", 0, "stop after this many training steps in total (0: all)")
+flags.DEFINE_integer(
+    "eval_every", 0, "also validate every this many steps inside an epoch (0: per epoch only)"
+)
 flags.DEFINE_bool("progress", True, "progress bars")
 flags.DEFINE_integer(
     "report_scenes",
@@ -72,7 +75,7 @@ def load(data: str):
 
 def train_learned(name: str) -> dict[str, float]:
     overrides = {}
-    for field in ("epochs", "batch_size", "learning_rate", "max_steps"):
+    for field in ("epochs", "batch_size", "learning_rate", "max_steps", "eval_every"):
         if getattr(FLAGS, field):
             overrides[field] = getattr(FLAGS, field)
     workdir = FLAGS.workdir or zoo.run_dir(name)

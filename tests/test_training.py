@@ -246,3 +246,29 @@ def test_sumo_shards_are_keyed_by_the_generator(monkeypatch, tmp_path):
     monkeypatch.setattr(sumo, "GENERATOR_VERSION", sumo.GENERATOR_VERSION + 1)
     assert shard_directory("sumo:", "val") != before
     assert shard_directory("sumo:", "train") != shard_directory("sumo:", "val")
+
+
+def test_eval_every_adds_validations_inside_epochs_for_the_learning_curve(readers, tmp_path):
+    """Validation at steps 2 and 4 inside each epoch as well as at the epoch ends; the curve
+    script reads them back in step order with the samples seen."""
+    import dataclasses
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "learning_curves", ROOT / "benchmarks" / "learning_curves.py"
+    )
+    learning_curves = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(learning_curves)
+    task, _ = lane_scorer_task()
+    steps_per_epoch = len(readers[0]) // CONFIG.batch_size
+    config = dataclasses.replace(CONFIG, epochs=2, eval_every=2)
+    train(task, readers[0], readers[1], config, tmp_path)
+    rows = learning_curves.validation_rows(tmp_path / "metrics.csv")
+    steps = [step for step, _, _ in rows]
+    ends = {steps_per_epoch, 2 * steps_per_epoch}
+    inside = {s for s in range(2, 2 * steps_per_epoch, 2) if s % steps_per_epoch}
+    assert set(steps) == ends | inside and steps == sorted(steps)
+    assert all("top1_accuracy" in metrics for _, _, metrics in rows)
+    (tmp_path / "metrics.csv").write_text("step,epoch,split,metric,value\nx,0,val,a,1\n")
+    with pytest.raises(ValueError, match="metrics.csv:2"):
+        learning_curves.validation_rows(tmp_path / "metrics.csv")

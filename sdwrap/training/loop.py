@@ -73,6 +73,8 @@ class TrainConfig:
     (and one at the end of every epoch); keep_checkpoints; max_steps: stop after this many steps
     in total (0: run all epochs), the way a time limit or a kill would; max_eval_scenes: score
     at most this many val scenes per epoch (0: all); eval_batch_size (0: batch_size);
+    eval_every: also validate every this many steps inside an epoch (0: at epoch ends only),
+    for learning curves with more points than epochs;
     optimizer: "adam" (the papers') or "sgd"; calibration_scenes: training scenes (the first
     ones, in file order) of the temperature fit of tasks with `fit`."""
 
@@ -89,6 +91,7 @@ class TrainConfig:
     max_steps: int = 0
     max_eval_scenes: int = 0
     eval_batch_size: int = 0
+    eval_every: int = 0
     progress: bool = True
     calibration_scenes: int = 1024
 
@@ -413,6 +416,10 @@ def train(
             bar.update(1)
             if step % config.checkpoint_every == 0:
                 save(step)
+            mid_epoch = step % steps_per_epoch and step < total_steps
+            if val_reader is not None and config.eval_every and mid_epoch:
+                if step % config.eval_every == 0:
+                    validate(epoch)
             if step >= total_steps:
                 break
         if step % steps_per_epoch == 0 or step >= total_steps:
