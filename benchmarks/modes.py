@@ -92,13 +92,14 @@ def main(argv):
     summary_rows, detail, records, skipped = [], [], [], []
     for name in FLAGS.models:
         try:
-            entry = zoo.entry(name, reader, FLAGS.runs)
+            r = zoo.restored(name, reader, FLAGS.runs) if name in zoo.PREDICTORS else None
+            entry = r.entry() if r else zoo.entry(name, reader, FLAGS.runs)
         except FileNotFoundError as error:
             skipped.append(f"{name}: {error}")
             continue
         steps = {"output": _output_view(entry, prior)}
-        if name in zoo.PREDICTORS:
-            steps = {"model": _model_view(zoo.restored(name, reader, FLAGS.runs)), **steps}
+        if r is not None:
+            steps = {"model": _model_view(r), **steps}
         for view, values in _collect(steps, entry, reader, scenes).items():
             s = summarise_modes(values)
             records.append({"model": entry.name, "view": view, **jax.tree.map(
@@ -107,6 +108,7 @@ def main(argv):
             summary_rows.append([
                 entry.name, view, str(s["scenes"]), _fmt(100 * s["win_share"], 1),
                 f"{100 * np.min(s['win_share']):.1f}",
+                _fmt(100 * s["top1_share"], 1) if ranked else "-",
                 f"{s['top1_rank']:.2f}" if ranked else "-",
                 f"{s['prob_travel_corr']:.2f}" if ranked else "-",
                 _fmt(s["sorted_probability"][:3]) if ranked else "-",
@@ -118,7 +120,8 @@ def main(argv):
     where = f"{FLAGS.data} {FLAGS.split}" if FLAGS.data.startswith("sumo") else FLAGS.data
     parts = [
         f"# Modes on {scenes} scenes of {where}",
-        "win share: % of scenes in which each mode (0..K-1) is the min-FDE mode; top-1 rank: "
+        "win share: % of scenes in which each mode (0..K-1) is the min-FDE mode; most probable: "
+        "% in which it has the highest probability; top-1 rank: "
         "the most probable mode's endpoint-error rank (0 = best; random 2.5); corr: mean "
         "per-scene correlation of probability and path length; '-': no ranking probabilities.",
         benchmark.markdown(

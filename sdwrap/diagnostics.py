@@ -24,6 +24,7 @@ def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Arra
 
     Returns:
       'winner' () int32: the valid mode of least FDE (-1 without ground truth or valid mode);
+      'top1' () int32: the most probable valid mode;
       'top1_rank' () float: how many valid modes have a strictly smaller FDE than the most
         probable mode (0 = it is the best; NaN where undefined);
       'fde' (K,): each mode's FDE at the last valid ground-truth step (inf for masked modes);
@@ -42,6 +43,7 @@ def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Arra
     start = jnp.linalg.norm(traj[:, 0], axis=-1)  # from the TV's current position (origin)
     return {
         "winner": jnp.where(defined, jnp.argmin(fde), -1).astype(jnp.int32),
+        "top1": jnp.argmax(one_hot).astype(jnp.int32),
         "top1_rank": jnp.where(defined, rank, jnp.nan),
         "fde": fde,
         "endpoint": traj[:, -1],
@@ -55,7 +57,9 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
     """Host-side summary of stacked `mode_diagnostics` results (leading axis: scenes).
 
     Returns: 'scenes' (with a winner); 'win_share' (K,) the share of those scenes in which each
-    mode is the min-FDE mode; 'endpoint_mean' / 'endpoint_std' (K, 2) of each mode's endpoint;
+    mode is the min-FDE mode; 'top1_share' (K,) in which it is the most probable one (one mode
+    near 100%: the weights hardly depend on the scene); 'endpoint_mean' / 'endpoint_std' (K, 2)
+    of each mode's endpoint;
     'mean_probability' (K,); 'sorted_probability' (K,) the mean of each scene's probabilities
     sorted high to low (near-equal rows: the weights hardly depend on the scene);
     'top1_rank' its mean (random ranking: (K - 1) / 2); 'prob_travel_corr' the mean over scenes
@@ -67,12 +71,15 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
     have = winner >= 0
     scenes = int(have.sum())
     win_share = np.bincount(winner[have], minlength=k)[:k] / max(scenes, 1)
+    top1 = np.asarray(values["top1"])[have]
+    top1_share = np.bincount(top1, minlength=k)[:k] / max(scenes, 1)
     endpoint = np.where(mask[..., None], np.asarray(values["endpoint"]), np.nan)
     p = np.where(mask, np.asarray(values["probability"]), np.nan)
     travel = np.where(mask, np.asarray(values["travel"]), np.nan)
     return {
         "scenes": scenes,
         "win_share": win_share,
+        "top1_share": top1_share,
         "endpoint_mean": np.nanmean(endpoint[have], axis=0),
         "endpoint_std": np.nanstd(endpoint[have], axis=0),
         "mean_probability": np.nanmean(p[have], axis=0),

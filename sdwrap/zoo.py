@@ -194,6 +194,9 @@ class Restored:
     frame: str
     history: str
 
+    def entry(self) -> Entry:
+        return Entry(display_name(self.name), self.predict, self.frame == "sd", self.net.graph_fn)
+
     def predict(self, scene, graph):
         """The prediction the benchmark scores, in whatever frame `scene` is in."""
         return calibrated_prediction(
@@ -246,5 +249,4 @@ def entry(
             DISPLAY[name], lambda scene, graph: constant_acceleration(scene, ALONG_CENTRELINE),
             True, ranked=False,
         )  # fmt: skip
-    r = restored(name, reader, runs, config, workdir)
-    return Entry(display_name(name), r.predict, r.frame == "sd", r.net.graph_fn)
+    return restored(name, reader, runs, config, workdir).entry()

@@ -38,7 +38,7 @@ def test_winner_rank_and_travel():
     """Endpoints 10, 20, 30, 40 m ahead, ground truth at 31 m: mode 2 wins; the most probable
     mode (0, at 10 m) has three modes closer than it: rank 3."""
     out = mode_diagnostics(_prediction([10, 20, 30, 40], [0.4, 0.3, 0.2, 0.1]), _scene(31.0))
-    assert int(out["winner"]) == 2
+    assert int(out["winner"]) == 2 and int(out["top1"]) == 0
     assert float(out["top1_rank"]) == 3.0
     np.testing.assert_allclose(out["travel"], [10, 20, 30, 40], rtol=1e-5)
     np.testing.assert_allclose(out["fde"], [21, 11, 1, 9], atol=1e-4)
@@ -73,6 +73,7 @@ def test_summary_counts_wins_and_a_constant_weighting():
     s = summarise_modes(values)
     assert s["scenes"] == 3
     np.testing.assert_allclose(s["win_share"], [1 / 3, 2 / 3, 0.0])
+    np.testing.assert_allclose(s["top1_share"], [0.0, 0.0, 1.0])
     assert s["prob_travel_corr"] == pytest.approx(1.0)
     np.testing.assert_allclose(s["sorted_probability"], [3 / 6, 2 / 6, 1 / 6], atol=1e-6)
     assert s["top1_rank"] == pytest.approx((2 + 1 + 2) / 3)
