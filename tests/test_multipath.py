@@ -24,6 +24,7 @@ from sdwrap.models.multipath import (
     featurize,
     mixture_nll,
     multipath_model,
+    winner_takes_all_nll,
 )
 from sdwrap.scene import AgentType, Scenario, SceneConfig, build_scene, to_device
 
@@ -269,6 +270,59 @@ def test_mixture_nll_of_one_unit_gaussian_is_half_the_squared_error():
     mix = Mixture(jnp.zeros(1), jnp.zeros((1, 3, 2)), zeros, zeros, zeros)
     got = mixture_nll(mix, jnp.asarray(d), jnp.array([True, True, False]))
     assert float(got) == pytest.approx(0.5 * (5.0 + 1.25), rel=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_winner_takes_all_is_the_winners_nll_plus_its_cross_entropy(seed):
+    """Against the float64 mixture NLL of the winning mode alone (its weight set to one) plus
+    -log softmax(logits)[winner]; the other modes' Gaussians do not enter."""
+    rng = np.random.default_rng(seed)
+    k, tf = 3, 4
+    logits = rng.normal(size=k)
+    mean = rng.normal(size=(k, tf, 2))
+    a, b, c = (rng.normal(0, 0.7, size=(k, tf)) for _ in range(3))
+    target = rng.normal(size=(tf, 2))
+    valid = np.array([True, True, False, True])
+    mix = Mixture(*(jnp.asarray(x, jnp.float32) for x in (logits, mean, a, b, c)))
+    for winner in range(k):
+        got = winner_takes_all_nll(mix, jnp.asarray(target, jnp.float32), valid, winner)
+        one = [x[winner : winner + 1] for x in (mean, a, b, c)]
+        own = _direct_nll(np.zeros(1), *one, target, valid)
+        log_p = logits - logits.max() - np.log(np.sum(np.exp(logits - logits.max())))
+        assert float(got) == pytest.approx(own - log_p[winner], rel=1e-5, abs=1e-5)
+        moved = mix.replace(mean=mix.mean.at[(winner + 1) % k].add(5.0))
+        again = winner_takes_all_nll(moved, jnp.asarray(target, jnp.float32), valid, winner)
+        assert float(again) == pytest.approx(float(got), rel=1e-6)
+
+
+def test_winner_takes_all_loss_trains_the_closest_mode(scenes):
+    """With loss='winner_takes_all' the training loss is the WTA term (the mixture NLL is kept
+    as a diagnostic) and it falls when overfitting two scenes; an unknown loss is named."""
+    model = multipath_model(dataclasses.replace(TINY, loss="winner_takes_all"), SCENE)
+    params = model.init(jax.random.key(0), scenes[0], None)
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *scenes)
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+
+    def batch_loss(p, rng):
+        rngs = jax.random.split(rng, 2)
+        losses, aux = jax.vmap(model.loss, in_axes=(None, 0, None, 0))(p, batch, None, rngs)
+        return jnp.mean(losses), aux
+
+    @jax.jit
+    def step(p, o, rng):
+        (loss, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(p, rng)
+        updates, o = tx.update(grads, o, p)
+        return optax.apply_updates(p, updates), o, loss, aux
+
+    losses = []
+    for i in range(150):
+        params, opt, loss, aux = step(params, opt, jax.random.key(i))
+        losses.append(float(loss))
+    assert "wta_nll" in aux and np.allclose(aux["wta_nll"].mean(), losses[-1], rtol=1e-5)
+    assert np.mean(losses[-10:]) < losses[0] - 10.0, (losses[0], losses[-10:])
+    with pytest.raises(ValueError, match="loss='hinge'"):
+        multipath_model(dataclasses.replace(TINY, loss="hinge"), SCENE)
 
 
 def test_loss_decreases_when_overfitting_two_scenes(scenes, tiny_model, train_step):

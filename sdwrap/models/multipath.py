@@ -144,6 +144,12 @@ class MultiPathConfig:
     output_scale_m: float = 10.0
     normalise_inputs: bool = True
     stats: FeatureStats = FeatureStats()
+    # "mixture": MPA's full-mixture NLL; "winner_takes_all": the NLL of the mode closest to the
+    # ground truth (least ADE) plus the cross-entropy of the logits towards that mode, as the
+    # original MultiPath's hard anchor assignment and MTR. Under the mixture NLL the weights
+    # learn which Gaussian explains the future best, which for the summed 30-step likelihood
+    # favours broad modes; WTA trains them to say which mode's mean is closest.
+    loss: str = "mixture"
 
     @property
     def history_size(self) -> int:
@@ -212,6 +218,9 @@ class InputWidths:
         return cls(state=13, diff=11, mcg=24, road=27, num_future=80)
 
 
+LOSSES = ("mixture", "winner_takes_all")
+
+
 def resolve_config(config: str | MultiPathConfig) -> MultiPathConfig:
     if isinstance(config, MultiPathConfig):
         cfg = config
@@ -227,6 +236,8 @@ def resolve_config(config: str | MultiPathConfig) -> MultiPathConfig:
             f"MultiPathConfig.running_mean={cfg.running_mean!r}; choose 'mpa' (MPA's prev + "
             "new / i) or 'mean' (the true running mean)"
         )
+    if cfg.loss not in LOSSES:
+        raise ValueError(f"MultiPathConfig.loss={cfg.loss!r}; choose from {', '.join(LOSSES)}")
     return cfg
 
 
@@ -705,7 +716,12 @@ def mixture_nll(mixture: Mixture, target, valid):
     e^-c [[e^-a cosh b, -sinh b], [-sinh b, e^a cosh b]]; the constant log 2 pi per step is
     omitted (as in MPA).
     """
-    m = mixture
+    log_lik = jax.nn.log_softmax(mixture.logits) + _mode_log_likelihoods(mixture, target, valid)
+    return -jax.nn.logsumexp(log_lik)
+
+
+def _mode_log_likelihoods(m: Mixture, target, valid):
+    """(K,) log-likelihood of the trajectory under each mode's Gaussians (no log 2 pi)."""
     d = target[None] - m.mean  # (K, Tf, 2)
     dx, dy = d[..., 0], d[..., 1]
     ch, sh = jnp.cosh(m.b), jnp.sinh(m.b)
@@ -713,8 +729,13 @@ def mixture_nll(mixture: Mixture, target, valid):
         jnp.exp(-m.a) * ch * dx**2 - 2 * sh * dx * dy + jnp.exp(m.a) * ch * dy**2
     )
     step = 0.5 * quad + m.c
-    log_lik = jax.nn.log_softmax(m.logits) - jnp.sum(jnp.where(valid[None], step, 0.0), -1)
-    return -jax.nn.logsumexp(log_lik)
+    return -jnp.sum(jnp.where(valid[None], step, 0.0), -1)
+
+
+def winner_takes_all_nll(mixture: Mixture, target, valid, winner):
+    """The NLL of mode `winner` alone plus the cross-entropy of the logits towards it."""
+    log_p = jax.nn.log_softmax(mixture.logits)
+    return -(log_p[winner] + _mode_log_likelihoods(mixture, target, valid)[winner])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -829,11 +850,16 @@ def multipath_model(
         m = mixture(params, scene, rng)
         target = scene.future_xy[0]
         valid = scene.future_valid[0]
-        nll = mixture_nll(m, (target - out_mean) / out_scale, valid)
         err = jnp.linalg.norm(m.mean * out_scale + out_mean - target[None], axis=-1)
         count = jnp.maximum(jnp.sum(valid), 1)
         ade = jnp.sum(jnp.where(valid[None], err, 0.0), -1) / count
-        return nll, {"nll": nll, "min_ade_m": jnp.min(ade)}
+        normalised = (target - out_mean) / out_scale
+        nll = mixture_nll(m, normalised, valid)
+        if cfg.loss == "mixture":
+            return nll, {"nll": nll, "min_ade_m": jnp.min(ade)}
+        winner = jnp.argmin(jax.lax.stop_gradient(ade))
+        wta = winner_takes_all_nll(m, normalised, valid, winner)
+        return wta, {"nll": nll, "wta_nll": wta, "min_ade_m": jnp.min(ade)}
 
     return Model(name="multipath", init=init, apply=apply, loss=loss, graph_fn=no_graph)
 
@@ -855,5 +881,6 @@ __all__ = [
     "measure_feature_stats",
     "mixture_nll",
     "multipath_model",
+    "winner_takes_all_nll",
     "resolve_config",
 ]
