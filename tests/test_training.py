@@ -249,7 +249,7 @@ def test_sumo_shards_are_keyed_by_the_generator(monkeypatch, tmp_path):
 
 
 def test_eval_every_adds_validations_inside_epochs_for_the_learning_curve(readers, tmp_path):
-    """Validation at steps 2 and 4 inside each epoch as well as at the epoch ends; the curve
+    """Validation every 2 steps into each epoch as well as at the epoch ends; the curve
     script reads them back in step order with the samples seen."""
     import dataclasses
     import importlib.util
@@ -266,7 +266,7 @@ def test_eval_every_adds_validations_inside_epochs_for_the_learning_curve(reader
     rows = learning_curves.validation_rows(tmp_path / "metrics.csv")
     steps = [step for step, _, _ in rows]
     ends = {steps_per_epoch, 2 * steps_per_epoch}
-    inside = {s for s in range(2, 2 * steps_per_epoch, 2) if s % steps_per_epoch}
+    inside = {e * steps_per_epoch + i for e in (0, 1) for i in range(2, steps_per_epoch, 2)}
     assert set(steps) == ends | inside and steps == sorted(steps)
     assert all("top1_accuracy" in metrics for _, _, metrics in rows)
     (tmp_path / "metrics.csv").write_text("step,epoch,split,metric,value\nx,0,val,a,1\n")

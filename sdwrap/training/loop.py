@@ -73,7 +73,7 @@ class TrainConfig:
     (and one at the end of every epoch); keep_checkpoints; max_steps: stop after this many steps
     in total (0: run all epochs), the way a time limit or a kill would; max_eval_scenes: score
     at most this many val scenes per epoch (0: all); eval_batch_size (0: batch_size);
-    eval_every: also validate every this many steps inside an epoch (0: at epoch ends only),
+    eval_every: also validate every this many steps into each epoch (0: at epoch ends only),
     for learning curves with more points than epochs;
     optimizer: "adam" (the papers') or "sgd"; calibration_scenes: training scenes (the first
     ones, in file order) of the temperature fit of tasks with `fit`."""
@@ -416,9 +416,11 @@ def train(
             bar.update(1)
             if step % config.checkpoint_every == 0:
                 save(step)
-            mid_epoch = step % steps_per_epoch and step < total_steps
-            if val_reader is not None and config.eval_every and mid_epoch:
-                if step % config.eval_every == 0:
+            # Counted from the epoch's start, so that no mid-epoch validation falls a step
+            # beside the one at the epoch's end.
+            into_epoch = step % steps_per_epoch
+            if val_reader is not None and config.eval_every and into_epoch:
+                if into_epoch % config.eval_every == 0 and step < total_steps:
                     validate(epoch)
             if step >= total_steps:
                 break
