@@ -74,8 +74,10 @@ def _collect(steps, entry, reader, scenes: int) -> dict[str, dict[str, np.ndarra
         for view, step in steps.items():
             out = step(ex.scene, ex.centrelines, graph)
             parts[view].append({k: np.asarray(v)[keep] for k, v in out.items()})
+    # The last batch may reach past `scenes`: keep exactly the first `scenes`.
     return {
-        view: {k: np.concatenate([p[k] for p in ps]) for k in ps[0]} for view, ps in parts.items()
+        view: {k: np.concatenate([p[k] for p in ps])[:scenes] for k in ps[0]}
+        for view, ps in parts.items()
     }
 
 
@@ -131,6 +133,7 @@ def main(argv):
                 "scenes",
                 "win share per mode [%]",
                 "least [%]",
+                "most probable per mode [%]",
                 "top-1 rank",
                 "corr(p, length)",
                 "top-3 mean sorted p",

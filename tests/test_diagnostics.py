@@ -91,5 +91,7 @@ def test_the_script_on_the_argoverse_2_sample(tmp_path):
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     text = (tmp_path / "modes.md").read_text()
-    assert "| CA | output |" in text and "| CA-SD | output |" in text
+    assert "| CA | output | 1 |" in text and "| CA-SD | output | 1 |" in text  # one scene
+    table = [line for line in text.splitlines() if line.startswith("| ")][:3]
+    assert len({line.count("|") for line in table}) == 1, table  # header and rows agree
     assert "mpp: " in text and "no checkpoint" in text
