@@ -246,17 +246,23 @@ def _direct_nll(logits, mean, a, b, c, target, valid):
     return -(per_mode.max() + np.log(np.sum(np.exp(per_mode - per_mode.max()))))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_mixture_nll_matches_a_direct_float64_computation(seed):
+def _random_mixture(seed: int, k: int = 3, tf: int = 4):
+    """float64 (logits, mean, a, b, c), a target and a validity mask (step 0 valid), and the
+    float32 `Mixture` of the same parameters."""
     rng = np.random.default_rng(seed)
-    k, tf = 3, 4
     logits = rng.normal(size=k)
     mean = rng.normal(size=(k, tf, 2))
     a, b, c = (rng.normal(0, 0.7, size=(k, tf)) for _ in range(3))
     target = rng.normal(size=(tf, 2))
     valid = rng.random(tf) < 0.7
     valid[0] = True
-    mix = Mixture(*(jnp.asarray(x, jnp.float32) for x in (logits, mean, a, b, c)))
+    params = (logits, mean, a, b, c)
+    return params, target, valid, Mixture(*(jnp.asarray(x, jnp.float32) for x in params))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mixture_nll_matches_a_direct_float64_computation(seed):
+    (logits, mean, a, b, c), target, valid, mix = _random_mixture(seed)
     got = jax.jit(mixture_nll)(mix, jnp.asarray(target, jnp.float32), jnp.asarray(valid))
     want = _direct_nll(logits, mean, a, b, c, target, valid)
     assert float(got) == pytest.approx(want, rel=1e-5, abs=1e-5)
@@ -276,14 +282,8 @@ def test_mixture_nll_of_one_unit_gaussian_is_half_the_squared_error():
 def test_winner_takes_all_is_the_winners_nll_plus_its_cross_entropy(seed):
     """Against the float64 mixture NLL of the winning mode alone (its weight set to one) plus
     -log softmax(logits)[winner]; the other modes' Gaussians do not enter."""
-    rng = np.random.default_rng(seed)
-    k, tf = 3, 4
-    logits = rng.normal(size=k)
-    mean = rng.normal(size=(k, tf, 2))
-    a, b, c = (rng.normal(0, 0.7, size=(k, tf)) for _ in range(3))
-    target = rng.normal(size=(tf, 2))
-    valid = np.array([True, True, False, True])
-    mix = Mixture(*(jnp.asarray(x, jnp.float32) for x in (logits, mean, a, b, c)))
+    (logits, mean, a, b, c), target, valid, mix = _random_mixture(seed)
+    k = len(logits)
     for winner in range(k):
         got = winner_takes_all_nll(mix, jnp.asarray(target, jnp.float32), valid, winner)
         one = [x[winner : winner + 1] for x in (mean, a, b, c)]
