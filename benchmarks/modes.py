@@ -42,10 +42,11 @@ flags.DEFINE_string("output_dir", "results/modes", "modes.md and modes.json")
 
 
 def _model_view(r: zoo.Restored):
+    """An SD row's own K modes in the frame of C*, as it was trained."""
+
     def one(scene, lines, graph):
-        if r.frame == "sd":
-            star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
-            scene = frame_of_training_centreline(scene, lines.xy, lines.point_mask, star)
+        star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
+        scene = frame_of_training_centreline(scene, lines.xy, lines.point_mask, star)
         return mode_diagnostics(r.predict(scene, graph), scene)
 
     return jax.jit(jax.vmap(one))
@@ -100,9 +101,13 @@ def main(argv):
             skipped.append(f"{name}: {error}")
             continue
         steps = {"output": _output_view(entry, prior)}
-        if r is not None:
+        if r is not None and r.frame == "sd":
             steps = {"model": _model_view(r), **steps}
-        for view, values in _collect(steps, entry, reader, scenes).items():
+        views = _collect(steps, entry, reader, scenes)
+        if r is not None and r.frame != "sd":
+            # A Cartesian row's own modes are what the benchmark scores: computed once.
+            views = {"model": views["output"], **views}
+        for view, values in views.items():
             s = summarise_modes(values)
             records.append({"model": entry.name, "view": view, **jax.tree.map(
                 lambda x: np.asarray(x).tolist(), s)})  # fmt: skip

@@ -832,8 +832,7 @@ def read_network_map(net_path: Path, *, shoulder_m: float = SHOULDER_M) -> Netwo
         ring = _shape(junction.get("shape"))
         if len(ring) >= 3:
             polygons.extend(_polygons(shapely.make_valid(shapely.Polygon(ring))))
-    area = shapely.simplify(shapely.unary_union(polygons), 0.02, preserve_topology=True)
-    area = shapely.unary_union([_fill_slivers(p) for p in _polygons(area)])
+    area = _tidy(shapely.unary_union(polygons))
     if shoulder_m > 0:
         area = road_surface(area, shoulder_m)
     return NetworkMap(lanes, area, lane_edge, lane_index, intersections, bypassed)
@@ -845,5 +844,10 @@ def road_surface(lane_area: shapely.Geometry, shoulder_m: float) -> shapely.Geom
     # Mitre joins keep the corners and the vertex count (round joins would add arcs, and
     # boundary edges are a budget of `SceneConfig`); the limit bevels very sharp corners.
     area = shapely.buffer(lane_area, shoulder_m, join_style="mitre", mitre_limit=2.0)
+    return _tidy(area)
+
+
+def _tidy(area: shapely.Geometry) -> shapely.Geometry:
+    """The area simplified to 2 cm (fewer boundary edges) without its crack-sized holes."""
     area = shapely.simplify(area, 0.02, preserve_topology=True)
     return shapely.unary_union([_fill_slivers(p) for p in _polygons(area)])

@@ -881,6 +881,6 @@ __all__ = [
     "measure_feature_stats",
     "mixture_nll",
     "multipath_model",
-    "winner_takes_all_nll",
     "resolve_config",
+    "winner_takes_all_nll",
 ]
