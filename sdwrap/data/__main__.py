@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from absl import app, flags
 
+from sdwrap import console
 from sdwrap.data import shards, sources
 
 FLAGS = flags.FLAGS
@@ -50,10 +51,13 @@ def main(argv) -> None:
             overwrite=FLAGS.overwrite,
             progress=FLAGS.progress,
         )
+    except shards.NoSpaceError as error:
+        raise SystemExit(f"error: {error}") from None
     except (sources.SourceNotAvailable, FileExistsError, FileNotFoundError) as error:
         raise app.UsageError(str(error)) from None
     print(shards.format_summary(manifest, FLAGS.output))
 
 
 if __name__ == "__main__":
+    console.quiet_libraries()
     app.run(main)

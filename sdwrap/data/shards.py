@@ -20,8 +20,10 @@ arrays as typed binary, no pickle) with scenario_id, source and example (the `Ex
 scene and centrelines as maps of their fields). The manifest records the format version, the
 configs (`SceneConfig`, `CentrelineConfig`, `MixConfig`) and their hash (`config_hash`), the
 shape and dtype of every array (`spec`), the source, path and options, every shard's record
-count, byte size and SHA-256, and the preprocessing summary (counts, skips by reason, scene mix,
-on-road waypoints). One dataset has one config: every record has the `spec` shapes.
+count, byte size and SHA-256, the preprocessing summary (counts, skips by reason, scene mix,
+on-road waypoints) and its own `checksum` (the SHA-256 of the canonical JSON of all the rest;
+format version 2, so version-1 manifests, which have none, are refused and rebuilt). One dataset
+has one config: every record has the `spec` shapes.
 
 Why ArrayRecord + Grain: random access per record lets `grain.MapDataset.shuffle` give a global,
 seeded, per-epoch permutation without holding the dataset in memory (records are read on
@@ -35,7 +37,11 @@ complete shards and a `.tmp` file but never a manifest, and never an incomplete 
 shard name. A reader only opens a directory with a manifest, and only the shards it lists (a
 new run in the same directory first deletes leftovers). On open, each shard's size must match
 the manifest (a truncated shard is named in a `ShardError`); `verify_checksums=True` also
-compares SHA-256; every record carries a CRC-32 that is checked when it is decoded.
+compares SHA-256; every record carries a CRC-32 that is checked when it is decoded. An edited
+manifest (its checksum differs, or it lists a shard twice) is a `ShardError` naming it; every
+error about damaged data says which directory to delete to rebuild it. A full disk while writing
+is one `NoSpaceError` (an `OSError`, ENOSPC) naming the directory, the space the run needs and
+the space free, raised after the run's files are deleted.
 
 Lane-change caveat: a TV that leaves the lane graph path it started on without a lateral lane
 change (say, straight on from a turn-only lane whose straight neighbour was not its start lane)
@@ -64,6 +70,7 @@ from __future__ import annotations
 
 import bisect
 import concurrent.futures
+import contextlib
 import dataclasses
 import hashlib
 import itertools
@@ -75,7 +82,7 @@ import threading
 import time
 import zlib
 from collections import Counter, deque
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence, Sized
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +92,7 @@ from flax import serialization, struct
 
 from sdwrap.centrelines import CentrelineConfig, Centrelines, find_centrelines
 from sdwrap.data import sources
+from sdwrap.disk import NoSpaceError, free_space, is_no_space, megabytes
 from sdwrap.scene import Scenario, Scene, SceneConfig, build_scene
 
 __all__ = [
@@ -95,6 +103,7 @@ __all__ = [
     "Batch",
     "Example",
     "MixConfig",
+    "NoSpaceError",
     "Record",
     "ShardError",
     "ShardReader",
@@ -115,7 +124,7 @@ __all__ = [
 ]
 
 FORMAT = "sdwrap-scene-shards"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the manifest carries its own checksum
 MANIFEST_NAME = "manifest.json"
 SHARD_PREFIX = "scenes-"
 SHARD_SUFFIX = ".array_record"
@@ -419,13 +428,24 @@ def _file_digest(path: Path) -> tuple[int, str]:
     return path.stat().st_size, digest.hexdigest()
 
 
+def _manifest_checksum(manifest: Mapping[str, Any]) -> str:
+    """SHA-256 of the canonical JSON of everything in a manifest but its checksum."""
+    rest = {key: value for key, value in manifest.items() if key != "checksum"}
+    text = json.dumps(_canonical(rest), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as file:
-        file.write(text)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk must not leave half a manifest behind
+        raise
 
 
 class ShardWriter:
@@ -434,7 +454,9 @@ class ShardWriter:
     Records go to `.scenes-KKKKK.array_record.tmp`; when a shard is full (or on `close`) it is
     closed, hashed, fsynced and renamed to `scenes-KKKKK.array_record`. `abort` (and leaving a
     `with` block by an exception) deletes the open temporary file and the shards this writer
-    finished. `shards` lists the finished shards as manifest entries.
+    finished. `shards` lists the finished shards as manifest entries. If the disk fills up, the
+    `with` block deletes the same files and raises one `NoSpaceError`; `progress` (the share of
+    the run done, 0..1, when the caller knows it) lets it say how much space the run needs.
     """
 
     def __init__(self, directory: str | Path, records_per_shard: int = 1024):
@@ -447,6 +469,8 @@ class ShardWriter:
         self._writer = None
         self._tmp: Path | None = None
         self._count = 0
+        self.progress = 0.0  # 0: unknown
+        self._bytes_in = self._bytes_in_finished = 0  # record bytes given, in all / in shards
 
     def _open(self) -> None:
         from array_record.python.array_record_module import ArrayRecordWriter
@@ -459,6 +483,7 @@ class ShardWriter:
     def write(self, data: bytes) -> None:
         if self._writer is None:
             self._open()
+        self._bytes_in += len(data)
         self._writer.write(data)
         self._count += 1
         if self._count >= self.records_per_shard:
@@ -469,13 +494,15 @@ class ShardWriter:
             return
         self._writer.close()
         self._writer = None
-        tmp, self._tmp = self._tmp, None
+        tmp = self._tmp
         final = tmp.with_name(tmp.name[1:].removesuffix(".tmp"))
         size, sha256 = _file_digest(tmp)
         os.replace(tmp, final)
+        self._tmp = None  # only now: until renamed, `abort` must delete it
         self.shards.append(
             {"file": final.name, "num_records": self._count, "bytes": size, "sha256": sha256}
         )
+        self._bytes_in_finished = self._bytes_in
 
     def close(self) -> list[dict[str, Any]]:
         self._finish()
@@ -483,11 +510,12 @@ class ShardWriter:
 
     def abort(self) -> None:
         """Close and delete the open temporary file and every shard this writer finished."""
-        if self._writer is not None:
-            try:
-                self._writer.close()
-            finally:
-                self._writer = None
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            # A writer whose write failed (a full disk) fails its close again; its file goes
+            # anyway, and that second error would only hide the first.
+            with contextlib.suppress(RuntimeError, OSError):
+                writer.close()
         if self._tmp is not None:
             self._tmp.unlink(missing_ok=True)
             self._tmp = None
@@ -500,9 +528,35 @@ class ShardWriter:
 
     def __exit__(self, kind, value, traceback) -> None:
         if kind is None:
-            self.close()
+            try:
+                self.close()
+            except BaseException as error:
+                self._fail(error)
+                raise
         else:
-            self.abort()
+            self._fail(value)
+
+    def _fail(self, error: BaseException) -> None:
+        """Delete this run's files; a full disk becomes one `NoSpaceError` with the sizes."""
+        # The shard bytes of the records given so far, at zstd's ratio on the finished shards (1
+        # before the first): a full disk leaves an unknown part of the open shard unwritten.
+        finished = sum(shard["bytes"] for shard in self.shards)
+        ratio = finished / self._bytes_in_finished if self._bytes_in_finished else 1.0
+        made = self._bytes_in * ratio
+        self.abort()
+        if not is_no_space(error) or isinstance(error, NoSpaceError):
+            return
+        free = free_space(self.directory)  # after deleting this run's files
+        if self.progress:
+            need = f"needs about {megabytes(made / self.progress)}, {free} free"
+        else:
+            need = f"needs more than the {megabytes(made)} made before the disk filled, {free} free"
+        # `from None`: the low-level error says nothing more, and a second traceback would bury
+        # the message.
+        raise NoSpaceError(
+            f"no space left on device writing shards to {self.directory}: {need} (this run's "
+            "shards were deleted)"
+        ) from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -626,7 +680,7 @@ class _Tally:
                 f"no usable scenario in {source} {path}: {units} unit(s), skipped "
                 f"{self.skips.format()}; first errors: {json.dumps(self.skips.examples)[:2000]}"
             )
-        return {
+        manifest = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "config_hash": config_hash(*configs),
@@ -652,6 +706,8 @@ class _Tally:
             },
             "created_unix_s": round(time.time(), 3),
         }
+        manifest["checksum"] = _manifest_checksum(manifest)  # so an edited manifest is refused
+        return manifest
 
 
 def _record_event(record: Record) -> tuple:
@@ -705,16 +761,19 @@ def write_shards(
     out = Path(output)
     manifest_path = _prepare_output(out, overwrite)
     configs = (scene_config, centreline_config, mix_config)
+    total = len(records) if isinstance(records, Sized) else 0
+    # The manifest is written inside the block, so that an error there deletes the shards too.
     with ShardWriter(out, records_per_shard) as writer:
         tally = _Tally(writer, sources.SkipCounter())
-        for record in records:
+        for k, record in enumerate(records, 1):
             tally.record(*_record_event(record)[1:])
+            writer.progress = k / total if total else 0.0
         writer.close()
-    manifest = tally.manifest(
-        source=source, path=path, options={}, configs=configs, units=0, workers=1,
-        started=started,
-    )  # fmt: skip
-    _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
+        manifest = tally.manifest(
+            source=source, path=path, options={}, configs=configs, units=0, workers=1,
+            started=started,
+        )  # fmt: skip
+        _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
     return manifest
 
 
@@ -752,8 +811,9 @@ def preprocess(
 
     Raises:
       FileExistsError if `output` has a manifest and not `overwrite`; ValueError if nothing
-      usable was read; `SourceNotAvailable` for a missing reader. On any error (or Ctrl-C) the
-      shards of this run are deleted and no manifest is written.
+      usable was read; `SourceNotAvailable` for a missing reader; `NoSpaceError` if the disk
+      fills up. On any error (or Ctrl-C) the shards of this run are deleted and no manifest is
+      written.
     """
     from tqdm import tqdm
 
@@ -787,9 +847,11 @@ def preprocess(
         total, unit_name = (limit or None), "scenario"
 
     bar = tqdm(total=total, desc=f"preprocess {source}", unit=unit_name, disable=not progress)
-    with ShardWriter(out, records_per_shard) as writer:
+    # The bar is closed first, so that an error message starts on a line of its own; the
+    # manifest is written inside the block, so that an error there deletes the shards too.
+    with bar, ShardWriter(out, records_per_shard) as writer:
         tally = _Tally(writer, skips)
-        for events in _ordered_results(tasks, workers, settings):
+        for done, events in enumerate(_ordered_results(tasks, workers, settings), 1):
             for event in events:
                 if limit and tally.written >= limit:
                     break
@@ -799,15 +861,19 @@ def preprocess(
                     tally.record(*event[1:])
             bar.update(1 if src.parallel_units else len(events))
             bar.set_postfix(written=tally.written, skipped=skips.total, refresh=False)
+            # The share of the run done, for the space a `NoSpaceError` says the run needs.
+            writer.progress = max(
+                tally.written / limit if limit else 0.0,
+                done / len(units) if src.parallel_units and units else 0.0,
+            )
             if limit and tally.written >= limit:
                 break
         writer.close()
-    bar.close()
-    manifest = tally.manifest(
-        source=source, path=path, options=options, configs=configs, units=len(units),
-        workers=workers, started=started,
-    )  # fmt: skip
-    _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
+        manifest = tally.manifest(
+            source=source, path=path, options=options, configs=configs, units=len(units),
+            workers=workers, started=started,
+        )  # fmt: skip
+        _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
     return manifest
 
 
@@ -867,6 +933,13 @@ def read_manifest(directory: str | Path) -> dict[str, Any]:
             f"{path}: format version {manifest.get('format_version')}, this sdwrap reads "
             f"{FORMAT_VERSION}; rerun python -m sdwrap.data"
         )
+    rebuild = f"delete {directory} to rebuild it"
+    if manifest.get("checksum") != _manifest_checksum(manifest):
+        raise ShardError(f"{path}: manifest checksum mismatch (edited or damaged); {rebuild}")
+    files = Counter(shard["file"] for shard in manifest["shards"])
+    twice = sorted(file for file, count in files.items() if count > 1)
+    if twice:  # a valid checksum over an edited manifest, say; its records would be read twice
+        raise ShardError(f"{path}: shard(s) listed more than once: {', '.join(twice)}; {rebuild}")
     return manifest
 
 
@@ -885,7 +958,8 @@ class ShardReader:
 
     Raises:
       ShardError naming the manifest or the shard file: missing, truncated (size differs from
-      the manifest), checksum mismatch, unreadable or corrupt record.
+      the manifest), checksum mismatch, unreadable or corrupt record; for damaged data it says
+      to delete the directory to rebuild it.
     """
 
     def __init__(
@@ -905,18 +979,22 @@ class ShardReader:
         self._starts = np.concatenate([[0], np.cumsum(counts)]).astype(int).tolist()
         for shard, path in zip(self.manifest["shards"], self.paths, strict=True):
             if not path.exists():
-                raise ShardError(f"{path}: shard listed in the manifest is missing")
+                raise self._damaged(f"{path}: shard listed in the manifest is missing")
             size = path.stat().st_size
             if size != shard["bytes"]:
-                raise ShardError(
+                raise self._damaged(
                     f"{path}: truncated or changed shard: {size} bytes, the manifest says "
                     f"{shard['bytes']}"
                 )
             if verify_checksums and _file_digest(path)[1] != shard["sha256"]:
-                raise ShardError(f"{path}: corrupt shard (SHA-256 differs from the manifest)")
+                raise self._damaged(f"{path}: corrupt shard (SHA-256 differs from the manifest)")
         self._spec = {k: (tuple(v[0]), v[1]) for k, v in self.manifest["spec"].items()}
         self._readers: dict[int, Any] = {}
         self._lock = threading.Lock()
+
+    def _damaged(self, message: str) -> ShardError:
+        # Shards are only ever rebuilt whole (a cache of `prepared_shards` on its next use).
+        return ShardError(f"{message}; delete {self.directory} to rebuild it")
 
     def _check_configs(self, scene_config, centreline_config, mix_config) -> None:
         wanted = {
@@ -965,10 +1043,10 @@ class ShardReader:
             try:
                 reader = ArrayRecordReader(str(path), READER_OPTIONS)
             except RuntimeError as error:
-                raise ShardError(f"{path}: unreadable shard ({error})") from error
+                raise self._damaged(f"{path}: unreadable shard ({error})") from error
             expected = self.manifest["shards"][shard]["num_records"]
             if not reader.ok() or reader.num_records() != expected:
-                raise ShardError(
+                raise self._damaged(
                     f"{path}: damaged shard: {reader.num_records()} readable records, the "
                     f"manifest says {expected}"
                 )
@@ -980,17 +1058,20 @@ class ShardReader:
             try:
                 return self._reader(shard).read(list(local))
             except RuntimeError as error:
-                raise ShardError(
+                raise self._damaged(
                     f"{self.paths[shard]}: unreadable record(s) {local[0]}.. ({error})"
                 ) from error
 
     def _decode(self, data: bytes, shard: int, local: int) -> Record:
         where = f"{self.paths[shard]} record {local}"
-        record = decode_record(data, where)
+        try:
+            record = decode_record(data, where)
+        except ShardError as error:
+            raise self._damaged(str(error)) from error.__cause__
         spec = _flat_spec(record.example)
         for key, (shape, dtype) in self._spec.items():
             if key not in spec or tuple(spec[key][0]) != shape or spec[key][1] != dtype:
-                raise ShardError(f"{where}: {key} is {spec.get(key)}, the manifest says {shape}")
+                raise self._damaged(f"{where}: {key} is {spec.get(key)}, the manifest says {shape}")
         return record
 
     def __getitem__(self, index: int) -> Record:

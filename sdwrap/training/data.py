@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -86,7 +87,9 @@ def prepared_shards(
 ) -> Path:
     """The shard directory of `data` ('SOURCE:PATH', see `shard_directory`), preprocessed on
     first use and cached. `split` selects the SUMO split (other sources are read whole). A
-    directory without a manifest (an interrupted run) is rebuilt.
+    directory without a manifest (an interrupted run), or one that fails the cheap checks of
+    opening it (manifest checksum, shards present with their sizes), is rebuilt with a message on
+    stderr; damage only found while reading records is a `ShardError` saying to delete it.
     """
     source, path = parse_data(data)
     options = {"split": split} if source == "sumo" else {}
@@ -94,8 +97,14 @@ def prepared_shards(
         data, split, scene_config=scene_config, centreline_config=centreline_config,
         max_scenarios=max_scenarios,
     )  # fmt: skip
-    if (directory / "manifest.json").exists():
-        return directory
+    if (directory / shards.MANIFEST_NAME).exists():
+        try:
+            # Reads the manifest and stats the shards, but no shard bytes: cheap on every run.
+            ShardReader(directory, scene_config=scene_config, centreline_config=centreline_config)
+            return directory
+        except shards.ShardError as error:
+            reason = str(error).removesuffix(f"; delete {directory} to rebuild it")  # we do
+            print(f"rebuilding the shard cache {directory}: {reason}", file=sys.stderr, flush=True)
     shards.preprocess(
         source,
         path,
