@@ -36,7 +36,7 @@ import numpy as np
 import shapely
 from absl import app, flags
 
-from sdwrap import metrics
+from sdwrap import console, metrics
 from sdwrap.centrelines import find_centrelines
 from sdwrap.data import sources, sumo, sumo_networks
 from sdwrap.data.recordings import lane_polygon
@@ -504,4 +504,5 @@ def _same_map(map_json: Path, scenario) -> bool:
 
 
 if __name__ == "__main__":
+    console.quiet_libraries()
     app.run(main)

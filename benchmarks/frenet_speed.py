@@ -26,7 +26,7 @@ import shapely
 from absl import app, flags
 
 import sdwrap
-from sdwrap import frenet
+from sdwrap import console, frenet
 
 FLAGS = flags.FLAGS
 flags.DEFINE_integer("scenes", 64, "scenes B")
@@ -220,4 +220,5 @@ def main(_):
 
 
 if __name__ == "__main__":
+    console.quiet_libraries()
     app.run(main)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from sdwrap import benchmark, zoo
+from sdwrap import benchmark, console, zoo
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("models", ["mpp", "lanegcn"], "run names under --runs")
@@ -88,4 +88,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    console.quiet_libraries()
     app.run(main)

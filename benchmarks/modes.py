@@ -24,7 +24,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from sdwrap import benchmark, zoo
+from sdwrap import benchmark, console, zoo
 from sdwrap.centrelines import training_centreline
 from sdwrap.data.shards import ShardReader
 from sdwrap.diagnostics import mode_diagnostics, summarise_modes
@@ -162,4 +162,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    console.quiet_libraries()
     app.run(main)

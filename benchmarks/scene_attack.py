@@ -34,7 +34,7 @@ from pathlib import Path
 import jax
 from absl import app, flags
 
-from sdwrap import benchmark, zoo
+from sdwrap import benchmark, console, zoo
 from sdwrap.data.shards import ShardReader
 from sdwrap.training.data import epoch_batches, prepared_shards
 
@@ -164,4 +164,5 @@ def _select(results: benchmark.Results, variants) -> benchmark.Results:
 
 
 if __name__ == "__main__":
+    console.quiet_libraries()
     app.run(main)

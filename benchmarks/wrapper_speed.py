@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from sdwrap import aggregate, frenet
+from sdwrap import aggregate, console, frenet
 from sdwrap.centrelines import find_centrelines
 from sdwrap.data import sumo
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
@@ -162,4 +162,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    console.quiet_libraries()
     app.run(main)

@@ -20,10 +20,11 @@ from pathlib import Path
 
 from absl import app, flags
 
-from sdwrap import benchmark, zoo
+from sdwrap import benchmark, console, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.evaluate import BASELINES, evaluate_baseline
+from sdwrap.training import distributed
 from sdwrap.training.data import epoch_batches
 
 FLAGS = flags.FLAGS
@@ -54,6 +55,13 @@ flags.DEFINE_integer(
     "eval_every", 0, "also validate every this many steps inside an epoch (0: per epoch only)"
 )
 flags.DEFINE_bool("progress", True, "progress bars")
+flags.DEFINE_bool(
+    "multihost",
+    False,
+    "this is one process of a multi-process run (jax.distributed): coordinator, process "
+    "count and id from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID or the "
+    "cluster (Slurm, Open MPI, ...)",
+)
 flags.DEFINE_integer(
     "report_scenes",
     64,
@@ -117,6 +125,8 @@ def perturbed_report(name: str, workdir, reader: ShardReader, prior) -> None:
 
 def main(argv):
     del argv
+    if FLAGS.multihost:  # before anything touches a device
+        distributed.initialize()
     if FLAGS.model in zoo.LEARNED:
         summary = train_learned(FLAGS.model)
     else:
@@ -132,4 +142,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    console.quiet_libraries()
     app.run(main)

@@ -93,7 +93,8 @@ class LaneScorerModel:
     def init(self, rng: jax.Array):
         return self._module.init(rng)
 
-    def logits(self, params, scene: Scene, centrelines: Centrelines) -> jax.Array:
+    def _scores(self, params, scene: Scene, centrelines: Centrelines):
+        """((N,) raw scores, (N,) usable-centreline mask)."""
         xy, point_mask, valid = usable_centrelines(
             centrelines.xy, centrelines.point_mask, centrelines.mask
         )
@@ -101,16 +102,20 @@ class LaneScorerModel:
         scores = self._module.bind(params)(
             history_features(scene, self.config), poses.reshape(poses.shape[0], -1)
         )
+        return scores, valid
+
+    def logits(self, params, scene: Scene, centrelines: Centrelines) -> jax.Array:
+        scores, valid = self._scores(params, scene, centrelines)
         return jnp.where(valid, scores, -jnp.inf)
 
+    # The mask, not isfinite(logits), says which centrelines count: a NaN score from diverged
+    # parameters must reach the loss and the prior, not pass for an invalid centreline.
     def prior(self, params, scene: Scene, centrelines: Centrelines) -> jax.Array:
-        logits = self.logits(params, scene, centrelines)
-        valid = jnp.isfinite(logits)
+        logits, valid = self._scores(params, scene, centrelines)
         return jnp.where(valid, jax.nn.softmax(jnp.where(valid, logits, -1e30)), 0.0)
 
     def loss(self, params, scene: Scene, centrelines: Centrelines):
-        logits = self.logits(params, scene, centrelines)
-        valid = jnp.isfinite(logits)
+        logits, valid = self._scores(params, scene, centrelines)
         target = training_centreline(centrelines, scene.future_xy[0], scene.future_valid[0])
         safe = jnp.where(valid, logits, -1e30)
         log_p = safe - jax.nn.logsumexp(safe)

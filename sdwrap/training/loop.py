@@ -16,7 +16,7 @@ would have used at that step, and ends with the same parameters.
 
 from __future__ import annotations
 
-import csv
+import contextlib
 import dataclasses
 import json
 import math
@@ -36,8 +36,11 @@ from tqdm import tqdm
 from sdwrap import calibration, metrics
 from sdwrap.data.shards import ShardReader
 from sdwrap.models.base import no_graph
+from sdwrap.training import distributed
 from sdwrap.training.checkpoint import Checkpoints
 from sdwrap.training.data import GraphCache, ModelBatch, batches_per_epoch, epoch_batches
+from sdwrap.training.lock import WorkdirLock
+from sdwrap.training.run_log import MetricsLog
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,34 +128,10 @@ def _first_example(reader: ShardReader, graph_fn: Callable):
     return jax.tree.map(jnp.asarray, example), graph
 
 
-class MetricsLog:
-    """Append-only long-format CSV: step, epoch, split, metric, value."""
-
-    FIELDS = ("step", "epoch", "split", "metric", "value")
-
-    def __init__(self, path: Path, resume_step: int | None):
-        self.path = path
-        if resume_step is None or not path.exists():
-            with path.open("w", newline="") as f:
-                csv.writer(f).writerow(self.FIELDS)
-        else:
-            # Rows logged after the checkpoint we resume from would be logged again.
-            with path.open(newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
-            with path.open("w", newline="") as f:
-                writer = csv.DictWriter(f, self.FIELDS)
-                writer.writeheader()
-                writer.writerows(rows)
-
-    def write(self, step: int, epoch: int, split: str, values: dict[str, float]) -> None:
-        with self.path.open("a", newline="") as f:
-            writer = csv.writer(f)
-            for name, value in values.items():
-                writer.writerow([step, epoch, split, name, f"{float(value):.6g}"])
-
-
 def _mesh():
     # Auto axes: XLA propagates the batch sharding through vmap and inserts the all-reduce.
+    # jax.device_count() and make_mesh's default devices (jax.devices()) are those of all
+    # processes of a multi-process run (`sdwrap.training.distributed`), not only this one's.
     return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
 
 
@@ -280,6 +259,13 @@ def train(
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    # Processes of a multi-host run share the workdir; process 0 holds it for them.
+    lock = WorkdirLock(workdir) if distributed.is_primary() else contextlib.nullcontext()
+    with lock, contextlib.ExitStack() as closing:
+        return _train(task, train_reader, val_reader, config, workdir, resume, extra_meta, closing)
+
+
+def _train(task, train_reader, val_reader, config, workdir: Path, resume, extra_meta, closing):
     devices = jax.device_count()
     if config.batch_size % devices:
         raise ValueError(
@@ -299,6 +285,7 @@ def train(
     replicated = NamedSharding(mesh, P())
     sharded = NamedSharding(mesh, P("data"))
     tx = optimizer(config, steps_per_epoch)
+    schedule = learning_rate_schedule(config, steps_per_epoch)
     init_key, base_key = jax.random.split(jax.random.key(config.seed))
     if task.graph_fn is not no_graph:  # every epoch reads the same scenes' graphs
         task = dataclasses.replace(task, graph_fn=GraphCache(task.graph_fn))
@@ -307,7 +294,7 @@ def train(
     state = {"params": params, "opt_state": tx.init(params)}
 
     checkpoints = Checkpoints(workdir / "checkpoints", keep=config.keep_checkpoints)
-    step = 0
+    step, restored_from = 0, None
     if checkpoints.steps():
         if not resume:
             raise FileExistsError(
@@ -317,13 +304,18 @@ def train(
         restored = checkpoints.restore(state)
         if restored is not None:
             step, state, meta = restored
+            restored_from = checkpoints.directory / str(step)
             if meta.get("steps_per_epoch") != steps_per_epoch:
                 raise ValueError(
                     f"checkpoint {step} in {workdir} was made with "
                     f"{meta.get('steps_per_epoch')} steps per epoch, this data gives "
                     f"{steps_per_epoch}: the training data or batch size changed"
                 )
-    log = MetricsLog(workdir / "metrics.csv", step if step else None)
+    # Process 0 writes the run's files; the others of a multi-process run only compute.
+    primary = distributed.is_primary()
+    log = closing.enter_context(
+        MetricsLog(workdir / "metrics.csv", step if step else None, writer=primary)
+    )
     run = {
         "task": task.name,
         "config": dataclasses.asdict(config),
@@ -331,8 +323,9 @@ def train(
         "devices": devices,
         **(extra_meta or {}),
     }
-    (workdir / "run.json").write_text(json.dumps(run, indent=2, default=str))
-    state = jax.device_put(state, replicated)
+    if primary:
+        (workdir / "run.json").write_text(json.dumps(run, indent=2, default=str))
+    state = distributed.replicate(state, replicated)
 
     def batch_loss(params, batch: ModelBatch, key):
         keys = jax.random.split(key, batch.example.mask.shape[0])
@@ -365,7 +358,9 @@ def train(
             task, state["params"], train_reader, max_scenes=config.calibration_scenes,
             batch_size=config.eval_batch_size or config.batch_size, fitter=fitter,
         )  # fmt: skip
-        save_calibration(workdir, step, fitted)
+        if primary:
+            save_calibration(workdir, step, fitted)
+        distributed.barrier("calibration")  # every process then reads the same file
         log.write(step, epoch, "calibration", fitted)
         return fitted["temperature"]
 
@@ -380,7 +375,8 @@ def train(
 
     def save(at_step: int) -> None:
         meta = {"step": at_step, "steps_per_epoch": steps_per_epoch, "task": task.name}
-        checkpoints.save(at_step, jax.device_get(state), meta)
+        # Every process calls it (Orbax synchronises them); process 0 writes.
+        checkpoints.save(at_step, distributed.host_copy(state), meta)
 
     val_summary: dict[str, float] = {}
     bar = tqdm(
@@ -388,7 +384,7 @@ def train(
         initial=step,
         desc=f"train {task.name}",
         unit="step",
-        disable=not config.progress,
+        disable=not config.progress or not primary,
     )
     started, samples = time.perf_counter(), 0
     while step < total_steps:
@@ -402,17 +398,27 @@ def train(
             graph_fn=task.graph_fn,
         )
         for batch in stream:
-            batch = jax.device_put(batch, sharded)
+            batch = distributed.global_batch(batch, sharded)
             state, stats = train_step(state, batch, jax.random.fold_in(base_key, step))
             step += 1
             samples += config.batch_size
             if step % 10 == 0 or step == total_steps:
                 stats = {k: float(v) for k, v in jax.device_get(stats).items()}
                 if not all(math.isfinite(v) for v in stats.values()):
-                    raise FloatingPointError(f"step {step}: non-finite training values {stats}")
+                    source = ""
+                    if restored_from is not None:
+                        source = f" ({step - int(restored_from.name)} steps after restoring "
+                        source += f"{restored_from}; an older checkpoint may be sound)"
+                    raise FloatingPointError(
+                        f"step {step}: non-finite training values {stats}{source}"
+                    )
                 rate = samples / max(time.perf_counter() - started, 1e-9)
                 bar.set_postfix(loss=f"{stats['loss']:.4f}", samples_per_s=f"{rate:.1f}")
-                log.write(step, epoch, "train", {**stats, "samples_per_s": rate})
+                learning_rate = float(schedule(step - 1))
+                log.write(
+                    step, epoch, "train",
+                    {**stats, "learning_rate": learning_rate, "samples_per_s": rate},
+                )  # fmt: skip
             bar.update(1)
             if step % config.checkpoint_every == 0:
                 save(step)
@@ -430,10 +436,11 @@ def train(
                 temperature = calibrate(epoch)
             if val_reader is not None and step % steps_per_epoch == 0:
                 val_summary = validate(epoch)
-                tqdm.write(
-                    f"epoch {epoch + 1}: "
-                    + ", ".join(f"{k} {v:.3f}" for k, v in val_summary.items() if k[0] != "n")
-                )
+                if primary:
+                    tqdm.write(
+                        f"epoch {epoch + 1}: "
+                        + ", ".join(f"{k} {v:.3f}" for k, v in val_summary.items() if k[0] != "n")
+                    )
     bar.close()
     checkpoints.close()
     if task.fit is not None and load_calibration(workdir, step) is None:
@@ -443,7 +450,7 @@ def train(
         # Stopped inside an epoch (max_steps) or resumed at the end: still report val.
         val_summary = validate(step // steps_per_epoch)
     return {
-        "params": jax.device_get(state["params"]),
+        "params": distributed.host_copy(state["params"]),
         "step": step,
         "epoch": step // steps_per_epoch,
         "val": val_summary,
@@ -474,7 +481,6 @@ def restore_params(task: Task, reader: ShardReader, workdir: str | Path, config:
 
 
 __all__ = [
-    "MetricsLog",
     "Task",
     "TrainConfig",
     "evaluate_task",
