@@ -23,9 +23,11 @@ from absl import app, flags
 from sdwrap import benchmark, console, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
+from sdwrap.disk import NoSpaceError
 from sdwrap.evaluate import BASELINES, evaluate_baseline
-from sdwrap.training import distributed
+from sdwrap.training import CheckpointError, distributed
 from sdwrap.training.data import epoch_batches
+from sdwrap.training.lock import WorkdirLocked
 
 FLAGS = flags.FLAGS
 _SHARED_AV2 = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2" / "motion_forecasting"
@@ -128,7 +130,11 @@ def main(argv):
     if FLAGS.multihost:  # before anything touches a device
         distributed.initialize()
     if FLAGS.model in zoo.LEARNED:
-        summary = train_learned(FLAGS.model)
+        try:
+            summary = train_learned(FLAGS.model)
+        except (WorkdirLocked, NoSpaceError, CheckpointError) as error:
+            # Said in full by the message; a traceback would only bury it.
+            raise SystemExit(f"error: {error}") from None
     else:
         scenarios = load(FLAGS.data)
         if FLAGS.max_scenarios:

@@ -6,6 +6,7 @@ import os
 import random
 import shutil
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -312,3 +313,23 @@ def test_library_info_logs_show_when_asked_for(tmp_path, flags):
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
     assert ("checkpoint_manager.py" in done.stderr) == bool(flags)
+
+
+def test_the_command_line_says_the_workdir_is_in_use_in_one_line(tmp_path):
+    workdir = tmp_path / "run"
+    workdir.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    try:
+        WorkdirLock(workdir).path.write_text(
+            f'{{"pid": {holder.pid}, "host": "{socket.gethostname()}", "started": 0}}'
+        )
+        done = _train_command(workdir)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert done.returncode != 0
+    assert "Traceback" not in done.stderr
+    assert done.stderr.strip().splitlines()[-1] == (
+        f"error: {workdir} is in use by a running training (pid {holder.pid} on "
+        f"{socket.gethostname()}); wait for it to end or choose another --workdir"
+    )
