@@ -34,7 +34,12 @@ from sdwrap.wrapper import frame_of_training_centreline
 FLAGS = flags.FLAGS
 flags.DEFINE_list("models", list(zoo.BASELINES + zoo.PREDICTORS), "rows")
 flags.DEFINE_string("data", "sumo:", "SOURCE:PATH (default: embedded SUMO)")
-flags.DEFINE_string("split", "val", "split of the embedded SUMO data")
+flags.DEFINE_string(
+    "split",
+    "val",
+    "train, val or test (sdwrap.data.splits: a source's train/ val/ test/ folders, else a hash "
+    "split of its logs), or all: a source read whole, for transfer",
+)
 flags.DEFINE_integer("max_scenes", 500, "scenes (0: all)")
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")

@@ -46,7 +46,12 @@ flags.DEFINE_list(
 )
 flags.DEFINE_enum("table", "all", ["main", "ablation", "all"], "which tables")
 flags.DEFINE_string("data", "sumo:", "SOURCE:PATH to evaluate on (default: embedded SUMO)")
-flags.DEFINE_string("split", "val", "split of the embedded SUMO data")
+flags.DEFINE_string(
+    "split",
+    "val",
+    "train, val or test (sdwrap.data.splits: a source's train/ val/ test/ folders, else a hash "
+    "split of its logs), or all: a source read whole, for transfer",
+)
 flags.DEFINE_integer("max_scenes", 0, "evaluate at most this many scenes (0: all)")
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch (x 18 powers per attack)")
 flags.DEFINE_integer("workers", 2, "processes for the centreline search on perturbed maps")

@@ -6,9 +6,11 @@
 
 Baselines (ca, ca_sd: constant acceleration, Cartesian and along every centreline) are
 evaluated on --split. Learned models (lane_scorer; lanegcn and mpp with the _sd, _do and _nh
-variants) train on the train split of --data (preprocessed into cached shards on first use)
-with their default budgets (`sdwrap.zoo.TRAIN_CONFIGS`, or the paper's schedule with
---config=paper), validate after every epoch, checkpoint to --workdir, continue an interrupted
+variants) train on the train split of --data and validate on its val split (a source's train/
+and val/ folders, else a hash split of its logs by --val_fraction: `sdwrap.data.splits`;
+preprocessed into cached shards on first use) with their default budgets
+(`sdwrap.zoo.TRAIN_CONFIGS`, or the paper's schedule with --config=paper), validate after every
+epoch, checkpoint to --workdir, continue an interrupted
 run with --resume, and end with a short report on original and perturbed val scenes.
 """
 
@@ -23,6 +25,7 @@ from absl import app, flags
 from sdwrap import benchmark, console, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
+from sdwrap.data.splits import SplitConfig
 from sdwrap.disk import NoSpaceError
 from sdwrap.evaluate import BASELINES, evaluate_baseline
 from sdwrap.training import CheckpointError, distributed
@@ -45,7 +48,15 @@ flags.DEFINE_string(
     f"PATH is the cache root), av2:DIR (e.g. av2:{_SHARED_AV2}), commonroad:DIR, ...",
 )
 flags.DEFINE_string("split", "val", "split of the embedded SUMO dataset to evaluate on")
-flags.DEFINE_integer("max_scenarios", 0, "evaluate at most this many scenarios (0: all)")
+flags.DEFINE_integer(
+    "max_scenarios", 0, "use at most this many scenarios (of each split, for training; 0: all)"
+)
+flags.DEFINE_float(
+    "val_fraction",
+    0.1,
+    "a source without train/ and val/ folders is split by a hash of its logs' names: this share "
+    "of them validates (the embedded SUMO data has splits of its own)",
+)
 flags.DEFINE_integer("batch_size", 0, "scenes per batch (0: the model's default; 32 for baselines)")
 flags.DEFINE_string("report", "", "write the metrics as JSON to this file")
 flags.DEFINE_integer("epochs", 0, "training epochs (0: the model's default)")
@@ -97,6 +108,7 @@ def train_learned(name: str) -> dict[str, float]:
         resume=FLAGS.resume,
         max_scenarios=FLAGS.max_scenarios,
         progress=FLAGS.progress,
+        split_config=SplitConfig(val_fraction=FLAGS.val_fraction),
         **overrides,
     )
     print(f"\ntrained {name}: step {out['step']} (epoch {out['epoch']}), checkpoints in {workdir}")

@@ -13,6 +13,7 @@ from typing import Any
 
 from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
+from sdwrap.data.splits import SplitConfig
 from sdwrap.models.base import Model
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.training import Checkpoints, TrainConfig, restore_params, train
@@ -162,12 +163,14 @@ def train_named(
     resume: bool = False,
     max_scenarios: int = 0,
     progress: bool = True,
+    split_config: SplitConfig = SplitConfig(),
     **overrides,
 ):
     """Train a named model on the train split of `data` with its default budget (`overrides`:
-    TrainConfig fields), validating on the val split; SD predictors validate with the lane
+    TrainConfig fields), validating on the val split (`sdwrap.data.splits`, drawn by
+    `split_config` for a source without split folders); SD predictors validate with the lane
     scorer's prior when it is trained. Returns (train's output, the val reader, the prior)."""
-    splits = {"progress": progress, "max_scenarios": max_scenarios}
+    splits = {"progress": progress, "max_scenarios": max_scenarios, "split_config": split_config}
     train_reader = ShardReader(prepared_shards(data, "train", **splits))
     val_reader = ShardReader(prepared_shards(data, "val", **splits))
     prior = None if name == "lane_scorer" else lane_scorer_prior(val_reader, runs)

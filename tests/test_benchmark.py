@@ -101,8 +101,8 @@ def test_the_script_on_the_argoverse_2_sample_keeps_ca_sd_on_the_road(tmp_path):
     out = tmp_path / "out"
     done = subprocess.run(
         [sys.executable, "benchmarks/scene_attack.py", "--quick", f"--data=av2:{AV2_SAMPLE}",
-         "--models=ca,ca_sd", "--table=main", f"--output_dir={out}", "--progress=false",
-         "--workers=1"],
+         "--split=all", "--models=ca,ca_sd", "--table=main", f"--output_dir={out}",
+         "--progress=false", "--workers=1"],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
         env={**__import__("os").environ, "SDWRAP_CACHE": str(tmp_path / "cache")},
     )  # fmt: skip

@@ -84,7 +84,8 @@ def test_summary_counts_wins_and_a_constant_weighting():
 def test_the_script_on_the_argoverse_2_sample(tmp_path):
     """End to end for the parameter-free rows; an untrained learned row is skipped, named."""
     done = subprocess.run(
-        [sys.executable, "benchmarks/modes.py", f"--data=av2:{AV2_SAMPLE}", "--max_scenes=2",
+        [sys.executable, "benchmarks/modes.py", f"--data=av2:{AV2_SAMPLE}", "--split=all",
+         "--max_scenes=2",
          "--models=ca,ca_sd,mpp", f"--runs={tmp_path / 'runs'}", f"--output_dir={tmp_path}"],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
         env={**__import__("os").environ, "SDWRAP_CACHE": str(tmp_path / "cache")},

@@ -228,7 +228,7 @@ def test_an_edited_manifest_is_refused(tmp_path, records):
 
 def prepare(**kwargs) -> Path:
     return training_data.prepared_shards(
-        "fake:x", scene_config=SMALL, workers=1, progress=False, **kwargs
+        "fake:x", "all", scene_config=SMALL, workers=1, progress=False, **kwargs
     )
 
 

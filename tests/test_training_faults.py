@@ -276,9 +276,15 @@ def test_tensorboard_gets_loss_learning_rate_throughput_and_val_metrics(readers_
 
 
 def _train_command(workdir: Path, *flags: str) -> subprocess.CompletedProcess:
+    """A lane-scorer run on two links to the Argoverse 2 sample: one unit trains, one validates."""
+    data = workdir.parent / "av2"
+    for name in ("a", "b"):
+        data.mkdir(exist_ok=True)
+        if not (data / name).exists():
+            (data / name).symlink_to(AV2_SAMPLE, target_is_directory=True)
     env = {**os.environ, "SDWRAP_CACHE": str(workdir.parent / "cache")}
     return subprocess.run(
-        [sys.executable, "experiments/train.py", "--model=lane_scorer", f"--data=av2:{AV2_SAMPLE}",
+        [sys.executable, "experiments/train.py", "--model=lane_scorer", f"--data=av2:{data}",
          "--batch_size=1", "--epochs=1", f"--workdir={workdir}", "--report_scenes=0",
          "--noprogress", *flags],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,

@@ -791,11 +791,13 @@ def preprocess(
     records_per_shard: int = 1024,
     overwrite: bool = False,
     progress: bool = True,
+    units: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Read a dataset, build scenes and centrelines in parallel, write shards and a manifest.
 
     Args:
       source, path, options: what to read (`sdwrap.data.sources.iter_scenarios`).
+      units: read only these units of the source (a split, `sdwrap.data.splits`); default all.
       output: the shard directory (created; must not hold a manifest unless `overwrite`).
       scene_config, centreline_config, mix_config: the one config of this dataset.
       workers: worker processes (<= 1: in this process). The shards do not depend on it:
@@ -821,7 +823,11 @@ def preprocess(
     options = dict(options or {})
     sources.check_available(source)
     src = sources.SOURCES[source]
-    units = sources.list_units(source, path, **options)
+    if units is None:
+        units = sources.list_units(source, path, **options)
+    elif not src.parallel_units:
+        raise ValueError(f"source {source!r} is read as one stream; it cannot take `units`")
+    units = list(units)
     out = Path(output)
     manifest_path = _prepare_output(out, overwrite)
     configs = (scene_config, centreline_config, mix_config)

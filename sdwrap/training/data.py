@@ -7,6 +7,7 @@ Shape legend: B batch.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -20,8 +21,9 @@ import numpy as np
 from flax import struct
 
 from sdwrap.centrelines import CentrelineConfig
-from sdwrap.data import shards, sources
+from sdwrap.data import shards, sources, splits
 from sdwrap.data.shards import Example, ShardReader
+from sdwrap.data.splits import SplitConfig
 from sdwrap.models.base import no_graph
 from sdwrap.scene import SceneConfig
 
@@ -49,6 +51,36 @@ def parse_data(data: str) -> tuple[str, str]:
     return source, path
 
 
+def _split_source(source: str, path: str, split: str, split_config: SplitConfig):
+    """(path to read, units to read or None for all, a line saying what the split holds)."""
+    if source == "sumo":  # the generator makes its own splits
+        if split not in splits.SPLITS[:2]:
+            raise ValueError(f"split {split!r}: the SUMO dataset has 'train' and 'val'")
+        return path, None, None
+    if split == splits.WHOLE:
+        return path, None, None
+    if split not in splits.SPLITS:
+        raise ValueError(f"split {split!r}: expected one of {', '.join(splits.SPLITS)} or all")
+    folder = splits.split_folder(path, split)
+    if folder is not None:
+        return str(folder), None, f"{source}:{path}: split {split!r} is the folder {folder}"
+    units = sources.list_units(source, path)
+    chosen = splits.assign(units, split_config)
+    sizes = ", ".join(f"{s} {len(u)}" for s, u in chosen.items())
+    if not chosen[split]:
+        raise ValueError(
+            f"{source}:{path}: split {split!r} is empty ({len(units)} unit(s) by hash: {sizes}); "
+            "give a folder with train/ and val/ subfolders or more logs, or --split=all to "
+            "evaluate on all of it"
+        )
+    line = (
+        f"{source}:{path}: split {split!r} holds {len(chosen[split])} of {len(units)} units "
+        f"(by a hash of their names, val_fraction {split_config.val_fraction}, test_fraction "
+        f"{split_config.test_fraction}: {sizes})"
+    )
+    return path, chosen[split], line
+
+
 def shard_directory(
     data: str,
     split: str = "train",
@@ -56,23 +88,25 @@ def shard_directory(
     scene_config: SceneConfig = SceneConfig(),
     centreline_config: CentrelineConfig = CentrelineConfig(),
     max_scenarios: int = 0,
+    split_config: SplitConfig = SplitConfig(),
 ) -> Path:
     """Where `prepared_shards` caches `data` ('SOURCE:PATH'). The key covers the source, path,
-    split, `max_scenarios`, the shard config hash and, for the generated SUMO data, the
-    generator's own hash (`sumo.config_hash`: its config, `GENERATOR_VERSION` and the SUMO
-    version), so a changed setting or generator gives a new directory."""
+    split (and how it is drawn), `max_scenarios`, the shard config hash and, for the generated
+    SUMO data, the generator's own hash (`sumo.config_hash`: its config, `GENERATOR_VERSION` and
+    the SUMO version), so a changed setting or generator gives a new directory."""
     source, path = parse_data(data)
-    options = {"split": split} if source == "sumo" else {}
     config_hash = shards.config_hash(scene_config, centreline_config, shards.MixConfig())
-    key = [source, str(Path(path).resolve()) if path else "", options, max_scenarios, config_hash]
+    key = [source, str(Path(path).resolve()) if path else "", {"split": split}, max_scenarios]
+    key.append(config_hash)
     if source == "sumo":
         from sdwrap.data import sumo  # SUMO is only needed for the generated source
 
         # Without it, shards built by an older generator would be served after a change.
         key.append(sumo.config_hash(sumo.SumoConfig()))
+    elif split in splits.SPLITS:
+        key.append(dataclasses.asdict(split_config))
     digest = hashlib.sha256(json.dumps(key).encode()).hexdigest()[:16]
-    tag = f"{source}-{split}" if source == "sumo" else source
-    return cache_root() / "shards" / f"{tag}-{digest}"
+    return cache_root() / "shards" / f"{source}-{split}-{digest}"
 
 
 def prepared_shards(
@@ -82,21 +116,28 @@ def prepared_shards(
     scene_config: SceneConfig = SceneConfig(),
     centreline_config: CentrelineConfig = CentrelineConfig(),
     max_scenarios: int = 0,
+    split_config: SplitConfig = SplitConfig(),
     workers: int = 2,
     progress: bool = True,
 ) -> Path:
-    """The shard directory of `data` ('SOURCE:PATH', see `shard_directory`), preprocessed on
-    first use and cached. `split` selects the SUMO split (other sources are read whole). A
-    directory without a manifest (an interrupted run), or one that fails the cheap checks of
-    opening it (manifest checksum, shards present with their sizes), is rebuilt with a message on
-    stderr; damage only found while reading records is a `ShardError` saying to delete it.
+    """The shard directory of one split of `data` ('SOURCE:PATH', see `shard_directory`),
+    preprocessed on first use and cached. `split`: train, val or test (`sdwrap.data.splits`:
+    the train/ val/ test/ folders of a dataset laid out that way, else a hash split of its units
+    drawn by `split_config`; the SUMO dataset has train and val of its own), or all, the whole
+    source. The split's size is printed. A directory without a manifest (an interrupted run), or
+    one that fails the cheap checks of opening it (manifest checksum, shards present with their
+    sizes), is rebuilt with a message on stderr; damage only found while reading records is a
+    `ShardError` saying to delete it.
     """
     source, path = parse_data(data)
+    read_path, units, line = _split_source(source, path, split, split_config)
     options = {"split": split} if source == "sumo" else {}
     directory = shard_directory(
         data, split, scene_config=scene_config, centreline_config=centreline_config,
-        max_scenarios=max_scenarios,
+        max_scenarios=max_scenarios, split_config=split_config,
     )  # fmt: skip
+    if line:
+        print(line, file=sys.stderr, flush=True)
     if (directory / shards.MANIFEST_NAME).exists():
         try:
             # Reads the manifest and stats the shards, but no shard bytes: cheap on every run.
@@ -107,7 +148,7 @@ def prepared_shards(
             print(f"rebuilding the shard cache {directory}: {reason}", file=sys.stderr, flush=True)
     shards.preprocess(
         source,
-        path,
+        read_path,
         directory,
         options=options,
         scene_config=scene_config,
@@ -116,6 +157,7 @@ def prepared_shards(
         max_scenarios=max_scenarios,
         overwrite=True,
         progress=progress,
+        units=units,
     )
     return directory
 
