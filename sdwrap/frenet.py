@@ -40,16 +40,41 @@ than two distinct valid vertices defines no frame: every output is NaN (`frame_i
 beforehand; `sdwrap.validate` raises on the host). Points with NaN coordinates give NaN.
 
 All functions are pure and jittable, written for one polyline and lifted with `jax.vmap`.
+
+Arguments are checked when traced, from static shapes and dtypes only (free under `jit`; under
+`vmap` the functions see the unbatched shapes): a ValueError (shape) or TypeError (dtype) names
+the function, the argument, its shape and the expected one. Shapes: points / sd (2,) or (..., 2);
+centreline (M, 2) with M >= 2 (one polyline; vmap for batches); mask (M,) bool-like (nonzero is
+valid; a scalar broadcasts); origin (2,).
+
+Dtypes: the computation runs in the centreline's floating dtype when that is float32 (or float64
+with x64 enabled); float16, bfloat16 and integer centrelines are upcast to float32 at entry (the
+default float dtype with x64 enabled), and points, sd and origin are cast to that dtype. Results
+come out in it, float32 for float16/bfloat16 input: they are not cast back, since float16 cannot
+resolve s to better than 0.25 m beyond 256 m.
+
+Precision: float32 coordinates are spaced more than 1 cm apart beyond |x| = 2^17 m = 1.3e5 m;
+at UTM scale (x ~ 5e5 m, y ~ 4.5e6 m) s loses up to 2.6 m and d up to 0.6 m. Pass coordinates in
+a local frame: every host-side entry point (`sdwrap.scene.build_scene` and the data loaders)
+recentres on the TV in float64 before casting to float32; do the same (subtract the TV position
+in float64) before calling these functions on raw map coordinates. Called with concrete (not
+traced) float32 coordinates beyond that scale, `to_frenet`, `from_frenet`, `make_frame`,
+`project` and `scene_to_frenet` warn (`FrenetPrecisionWarning`, through `warnings.warn`, so by
+default once per calling line). Traced arguments (under `jit` or `vmap`) are not looked at,
+so compiled calls stay silent; only concrete arrays closed over by a traced function are, once,
+when it is traced.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import warnings
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from sdwrap.scene import Scene
@@ -61,6 +86,127 @@ _SEGMENTS_PER_STEP = 32
 # its temporaries then stay small (cache-resident, no fresh pages per call).
 _CHUNK_POINTS = 256
 _MAX_CHUNKS = 8
+# Beyond this magnitude float32 coordinates are spaced 2^-6 m = 1.6 cm apart (7.8 mm below it).
+FAR_COORDINATE_M = 2.0**17
+_CENTRELINE_SHAPE = "(M, 2) with M >= {} (one polyline; vmap for batches)"
+_POINTS_SHAPE = "(2,) or (..., 2)"
+
+
+class FrenetPrecisionWarning(UserWarning):
+    """Concrete float32 coordinates beyond 1.3e5 m, where their spacing exceeds 1 cm."""
+
+
+def _as_array(fn, name, x) -> jax.Array:
+    """`jnp.asarray(x)` (tracers pass through), with an error naming the argument."""
+    try:
+        return jnp.asarray(x)
+    except (TypeError, ValueError) as e:
+        raise TypeError(
+            f"{fn}: {name} is not an array of numbers ({type(x).__name__}): {e}"
+        ) from None
+
+
+def _compute_dtype(fn, name, dtype) -> np.dtype:
+    """The floating dtype that coordinates of `dtype` are computed in (float16 etc. upcast)."""
+    dtype = np.dtype(dtype)
+    if jnp.issubdtype(dtype, jnp.floating):
+        if dtype.itemsize >= 4:
+            return jax.dtypes.canonicalize_dtype(dtype)
+        return np.dtype(np.float32)
+    if jnp.issubdtype(dtype, jnp.integer):
+        return jax.dtypes.canonicalize_dtype(np.float64)  # float32 unless x64 is enabled
+    raise TypeError(
+        f"{fn}: {name} has dtype {dtype}; expected real floating-point or integer coordinates"
+    )
+
+
+def _coordinates(fn, name, x, dtype=None) -> jax.Array:
+    """(2,) or (..., 2) coordinates cast to `dtype` (default: their own compute dtype)."""
+    x = _as_array(fn, name, x)
+    if x.ndim == 0 or x.shape[-1] != 2:
+        raise ValueError(f"{fn}: {name} has shape {tuple(x.shape)}; expected {_POINTS_SHAPE}")
+    cast = _compute_dtype(fn, name, x.dtype)
+    return x.astype(cast if dtype is None else dtype)
+
+
+def _centreline(fn, centreline, min_vertices=2) -> jax.Array:
+    """A (M, 2) centreline in its compute dtype."""
+    xy = _as_array(fn, "centreline", centreline)
+    if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] < min_vertices:
+        expected = _CENTRELINE_SHAPE.format(min_vertices)
+        raise ValueError(f"{fn}: centreline has shape {tuple(xy.shape)}; expected {expected}")
+    return xy.astype(_compute_dtype(fn, "centreline", xy.dtype))
+
+
+def _mask(fn, mask, num_vertices):
+    """None or a bool-like (M,) mask (a scalar or (1,) broadcasts, as `jnp` would)."""
+    if mask is None:
+        return None
+    mask = _as_array(fn, "mask", mask)
+    if mask.shape not in ((), (1,), (num_vertices,)):
+        raise ValueError(
+            f"{fn}: mask has shape {tuple(mask.shape)}; expected (M,) = ({num_vertices},), "
+            "one flag per centreline vertex"
+        )
+    dtype = mask.dtype
+    if not any(jnp.issubdtype(dtype, kind) for kind in (jnp.bool_, jnp.integer, jnp.floating)):
+        raise TypeError(f"{fn}: mask has dtype {dtype}; expected bool (or 0/1 numbers)")
+    return mask
+
+
+def _origin(fn, origin, dtype) -> jax.Array:
+    if origin is None:
+        return jnp.zeros(2, dtype)
+    origin = _as_array(fn, "origin", origin)
+    if origin.shape != (2,):
+        raise ValueError(f"{fn}: origin has shape {tuple(origin.shape)}; expected (2,)")
+    _compute_dtype(fn, "origin", origin.dtype)  # rejects bool / complex
+    return origin.astype(dtype)
+
+
+def _host_values(x, dtype):
+    """x as a NumPy `dtype` array when its value is concrete (not traced), else None."""
+    if x is None or isinstance(x, jax.core.Tracer):
+        return None
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return None
+    try:  # lists may hold tracers
+        return np.asarray(x, dtype)
+    except (jax.errors.JAXTypeError, jax.errors.ConcretizationTypeError, TypeError, ValueError):
+        return None
+
+
+def _warn_if_far(fn, dtype, named, mask=None, stacklevel=3) -> None:
+    """Warn (on the host, concrete values only) about float32 coordinates beyond 1.3e5 m.
+
+    dtype: the compute dtype (nothing to warn about in float64). named: {argument name: the
+    argument as passed, already checked}; `mask` selects the rows of "centreline" to look at.
+    Traced arguments (under jit or vmap) are skipped: their values are unknown. One warning per
+    call, naming every argument that is too far out; its text depends only on the function and
+    those names, so Python's default filter shows it once per calling line.
+    """
+    if np.dtype(dtype) != np.float32:
+        return
+    far = []
+    for name, x in named.items():
+        values = _host_values(x, np.float64)
+        if values is None or values.size == 0:
+            continue
+        if name == "centreline":
+            valid = _host_values(mask, bool)
+            if valid is not None:
+                values = values[np.broadcast_to(valid, values.shape[:1])]
+        values = np.abs(values[np.isfinite(values)])
+        if values.size and values.max() >= FAR_COORDINATE_M:
+            far.append(name)
+    if far:
+        warnings.warn(
+            f"{fn}: {', '.join(far)} coordinates reach |x| >= 1.3e5 m, where float32 values are "
+            "spaced more than 1 cm apart (at UTM scale s and d lose metres); recentre in float64 "
+            "before the call, e.g. subtract the TV position from every coordinate argument",
+            FrenetPrecisionWarning,
+            stacklevel=stacklevel,
+        )
 
 
 @struct.dataclass
@@ -173,8 +319,12 @@ def _nearest_segment(frame: FrenetFrame, px, py):
     # Tie-break rank, unique per segment: 0 for the origin's segment, then alternately ahead
     # and behind, so near-ties resolve to the segment closest to the origin along the line.
     rank = 2 * jnp.abs(jnp.arange(num_segments) - k0) - (jnp.arange(num_segments) < k0)
-    # Non-negative floats order like their bit patterns read as signed integers of equal width.
-    key_type = jnp.int64 if px.dtype == jnp.float64 else jnp.int32
+    # Non-negative floats order like their bit patterns read as signed integers of equal width
+    # (the public functions upcast float16 / bfloat16, whose 16-bit patterns would not fit).
+    key_types = {np.dtype(np.float32): jnp.int32, np.dtype(np.float64): jnp.int64}
+    if np.dtype(px.dtype) not in key_types:
+        raise TypeError(f"_nearest_segment: points of dtype {px.dtype}; expected float32/64")
+    key_type = key_types[np.dtype(px.dtype)]
     rank = rank.astype(key_type)
 
     def body(k, best):
@@ -393,17 +543,11 @@ def _project_in_chunks(frame: FrenetFrame, px, py, nearest):
     return tuple(o[:p] for o in jax.lax.fori_loop(0, n, one_chunk, empty))
 
 
-def make_frame(centreline, mask=None, *, origin=None) -> FrenetFrame:
-    """Build the `FrenetFrame` of a (M, 2) polyline with optional (M,) mask.
-
-    origin (2,): the point whose projection is s = 0 (default (0, 0)).
-    """
-    xy, normals, seg_s0, length, n = _tables(centreline, mask)
+def _build_frame(xy, mask, origin) -> FrenetFrame:
+    """The numeric core of `make_frame` on checked (M, 2) vertices, mask and (2,) origin."""
+    xy, normals, seg_s0, length, n = _tables(xy, mask)
     num_segments = length.shape[0]
-    if num_segments < 1:
-        raise ValueError(f"a centreline needs at least 2 points, got shape {xy.shape}")
     dtype = xy.dtype
-    origin = jnp.zeros(2, dtype) if origin is None else jnp.asarray(origin, dtype)
     identity = jnp.arange(num_segments, dtype=jnp.int32)
     frame = FrenetFrame(
         vertices=xy,
@@ -433,14 +577,14 @@ def make_frame(centreline, mask=None, *, origin=None) -> FrenetFrame:
     )
 
 
-def frame_is_valid(centreline, mask=None) -> jax.Array:
-    """Whether the polyline has at least two distinct valid vertices (jittable)."""
-    return _tables(centreline, mask)[4] >= 2
+def _frame_arguments(fn, centreline, mask, origin):
+    """Checked centreline (M, 2), mask and origin (2,), in the centreline's compute dtype."""
+    xy = _centreline(fn, centreline)
+    return xy, _mask(fn, mask, xy.shape[0]), _origin(fn, origin, xy.dtype)
 
 
-def project(frame: FrenetFrame, points) -> tuple[jax.Array, jax.Array]:
-    """Project (P, 2) points: returns sd (P, 2) and the tangent yaw (P,) at each foot point."""
-    points = jnp.asarray(points, frame.vertices.dtype)
+def _project_points(frame: FrenetFrame, points) -> tuple[jax.Array, jax.Array]:
+    """`project` on checked (..., 2) points of the frame's dtype."""
     px, py = points[..., 0].reshape(-1), points[..., 1].reshape(-1)
     nearest = _nearest_segment(frame, px, py)
     s, d, yaw = _project_in_chunks(frame, px, py, nearest)
@@ -451,9 +595,8 @@ def project(frame: FrenetFrame, points) -> tuple[jax.Array, jax.Array]:
     return sd, yaw.reshape(points.shape[:-1])
 
 
-def unproject(frame: FrenetFrame, sd) -> tuple[jax.Array, jax.Array]:
-    """Inverse: (P, 2) (s, d) -> xy (P, 2) and the tangent yaw (P,) at s."""
-    sd = jnp.asarray(sd, frame.vertices.dtype)
+def _unproject_points(frame: FrenetFrame, sd) -> tuple[jax.Array, jax.Array]:
+    """`unproject` on checked (..., 2) (s, d) of the frame's dtype."""
     s = sd[..., 0].reshape(-1) + frame.s_origin
     d = sd[..., 1].reshape(-1)
     last = frame.last_segment
@@ -471,18 +614,78 @@ def unproject(frame: FrenetFrame, sd) -> tuple[jax.Array, jax.Array]:
     return xy.reshape(sd.shape), jnp.arctan2(-nx, ny).reshape(sd.shape[:-1])
 
 
+def make_frame(centreline, mask=None, *, origin=None) -> FrenetFrame:
+    """Build the `FrenetFrame` of a (M, 2) polyline, M >= 2, with optional (M,) bool-like mask.
+
+    origin (2,): the point whose projection is s = 0 (default (0, 0)). Shapes and dtypes are
+    checked when traced (ValueError / TypeError naming the argument); float16, bfloat16 and
+    integer centrelines are upcast to float32, which the frame then holds. Coordinates should be
+    local (float32 is spaced > 1 cm apart beyond 1.3e5 m): recentre map coordinates in float64
+    first, as the host-side entry points do; concrete ones beyond that warn (module docstring).
+    """
+    xy, checked_mask, checked_origin = _frame_arguments("make_frame", centreline, mask, origin)
+    _warn_if_far("make_frame", xy.dtype, {"centreline": centreline, "origin": origin}, mask)
+    return _build_frame(xy, checked_mask, checked_origin)
+
+
+def frame_is_valid(centreline, mask=None) -> jax.Array:
+    """Whether the (M, 2) polyline has at least two distinct valid vertices (jittable).
+
+    Also answers (False) for M < 2, where `make_frame` raises.
+    """
+    xy = _centreline("frame_is_valid", centreline, min_vertices=0)
+    mask = _mask("frame_is_valid", mask, xy.shape[0])
+    if xy.shape[0] == 0:
+        return jnp.zeros((), bool)
+    return _tables(xy, mask)[4] >= 2
+
+
+def project(frame: FrenetFrame, points) -> tuple[jax.Array, jax.Array]:
+    """Project (2,) or (..., 2) points: returns sd of the same shape and the tangent yaw (...,)
+    at each foot point, in the frame's dtype (points are cast to it)."""
+    checked = _coordinates("project", "points", points, frame.vertices.dtype)
+    _warn_if_far("project", checked.dtype, {"points": points})
+    return _project_points(frame, checked)
+
+
+def unproject(frame: FrenetFrame, sd) -> tuple[jax.Array, jax.Array]:
+    """Inverse: (2,) or (..., 2) (s, d) -> xy of the same shape and the tangent yaw (...,) at s."""
+    return _unproject_points(frame, _coordinates("unproject", "sd", sd, frame.vertices.dtype))
+
+
 def to_frenet(points, centreline, mask=None, *, origin=None) -> jax.Array:
     """Cartesian (P, 2) points -> (P, 2) (s, d) along a (M, 2) centreline with (M,) mask.
 
+    points may be (2,) or have any leading shape (..., 2); the result has the same shape.
     `jax.vmap(to_frenet)(points[B, P, 2], centrelines[B, M, 2])` batches over scenes; vmap over
-    centrelines with `in_axes=(None, 0)` for one scene.
+    centrelines with `in_axes=(None, 0)` for one scene. Shapes and dtypes are checked when traced
+    (a ValueError / TypeError names the argument). The result is float32 for float32, float16,
+    bfloat16 and integer centrelines (float16 / bfloat16 / integer inputs are upcast, not cast
+    back), float64 only for float64 centrelines with x64 enabled.
+
+    Precision: in float32 pass local coordinates (|x| below 1.3e5 m, where float32 spacing is
+    1 cm): at UTM scale s loses up to 2.6 m and d 0.6 m. Recentre in float64 before the call
+    (e.g. subtract the TV position from points, centreline and origin), as every host-side entry
+    point does; concrete inputs beyond that scale warn (`FrenetPrecisionWarning`), traced ones
+    cannot.
     """
-    return project(make_frame(centreline, mask, origin=origin), points)[0]
+    xy, checked_mask, checked_origin = _frame_arguments("to_frenet", centreline, mask, origin)
+    checked = _coordinates("to_frenet", "points", points, xy.dtype)
+    named = {"points": points, "centreline": centreline, "origin": origin}
+    _warn_if_far("to_frenet", xy.dtype, named, mask)
+    return _project_points(_build_frame(xy, checked_mask, checked_origin), checked)[0]
 
 
 def from_frenet(sd, centreline, mask=None, *, origin=None) -> jax.Array:
-    """(P, 2) (s, d) -> Cartesian (P, 2) along a (M, 2) centreline; inverse of `to_frenet`."""
-    return unproject(make_frame(centreline, mask, origin=origin), sd)[0]
+    """(P, 2) (s, d) -> Cartesian (P, 2) along a (M, 2) centreline; inverse of `to_frenet`.
+
+    sd may be (2,) or (..., 2). Argument checks, dtypes and precision as in `to_frenet`: the
+    result is in the centreline's coordinates, so recentre those in float64 beforehand.
+    """
+    xy, checked_mask, checked_origin = _frame_arguments("from_frenet", centreline, mask, origin)
+    sd = _coordinates("from_frenet", "sd", sd, xy.dtype)
+    _warn_if_far("from_frenet", xy.dtype, {"centreline": centreline, "origin": origin}, mask)
+    return _unproject_points(_build_frame(xy, checked_mask, checked_origin), sd)[0]
 
 
 def wrap_angle(angle):
@@ -517,13 +720,16 @@ def scene_to_frenet(scene: Scene, centreline, mask=None) -> Scene:
     position; agent headings become angles relative to the path tangent and velocities are
     rotated with it; lane orientation (yaw) is replaced by the lane's signed curvature. Masked
     entries are zeroed. The drivable area is not carried over (its edges are masked out): off-road
-    checks run on predictions mapped back to Cartesian coordinates.
+    checks run on predictions mapped back to Cartesian coordinates. centreline (M, 2) and mask
+    (M,) are checked as in `to_frenet`.
     """
-    origin = scene.agent_xy[0, -1]
-    frame = make_frame(centreline, mask, origin=origin)
+    fn, origin = "scene_to_frenet", scene.agent_xy[0, -1]
+    xy, checked_mask, checked_origin = _frame_arguments(fn, centreline, mask, origin)
+    _warn_if_far(fn, xy.dtype, {"centreline": centreline}, mask)
+    frame = _build_frame(xy, checked_mask, checked_origin)
 
     def points(xy, valid):
-        sd, yaw = project(frame, xy.reshape(-1, 2))
+        sd, yaw = _project_points(frame, xy.reshape(-1, 2).astype(frame.vertices.dtype))
         sd = sd.reshape(xy.shape)
         yaw = yaw.reshape(xy.shape[:-1])
         return jnp.where(valid[..., None], sd, 0.0), yaw
