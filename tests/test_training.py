@@ -171,6 +171,7 @@ def assert_trains_and_validates(task, readers, config, workdir):
     return out
 
 
+@pytest.mark.slow
 def test_an_sd_predictor_with_history_dropout_trains_and_validates_through_the_wrapper(
     readers, tmp_path
 ):
@@ -184,6 +185,7 @@ def test_an_sd_predictor_with_history_dropout_trains_and_validates_through_the_w
     assert_trains_and_validates(task, readers, config, tmp_path)
 
 
+@pytest.mark.slow
 def test_lanegcn_over_its_nearest_lanes_trains_with_the_batch_pooled_loss(readers, tmp_path):
     """LaneGCN (tiny) reading the 16 nearest lane pieces and 8 nearest agents of the default
     scenes, its loss normalised over all supervised actors of the batch (`Model.pool_loss`),
