@@ -22,7 +22,15 @@ def test_every_unit_lands_in_exactly_one_split_and_keeps_it_when_others_join(nam
     chosen = splits.assign(units, config)
     assert sorted(u for part in chosen.values() for u in part) == sorted(units)
     more = splits.assign([*units, "/elsewhere/new_log"], config)
-    if chosen["val"]:  # else the rule that val is never empty may move a unit
+    by_hash = [
+        config.test_fraction
+        <= splits.unit_position(n, config.salt)
+        < config.test_fraction + config.val_fraction
+        for n in names
+    ]  # fmt: skip
+    # Stable when val holds a unit by its hash; else the rule that val is never empty moved one
+    # there, and a newcomer in the val range may take its place.
+    if any(by_hash):
         for split, part in chosen.items():
             assert set(part) <= set(more[split])
 
