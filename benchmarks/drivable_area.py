@@ -37,10 +37,11 @@ import shapely
 from absl import app, flags
 
 from sdwrap import console, metrics
+from sdwrap.baselines import constant_acceleration_sd
 from sdwrap.centrelines import find_centrelines
 from sdwrap.data import sources, sumo, sumo_networks
 from sdwrap.data.recordings import lane_polygon
-from sdwrap.models.constant_acceleration import constant_acceleration, constant_acceleration_sd
+from sdwrap.models.constant_acceleration import constant_acceleration
 from sdwrap.scene import build_scene, scene_to_world, stack_scenes
 
 FLAGS = flags.FLAGS
@@ -69,8 +70,8 @@ def sumo_config(num: int, **overrides) -> sumo.SumoConfig:
 
 
 def sumo_net(config: sumo.SumoConfig, index: int, folder: Path) -> Path:
-    """The .net.xml of val network `index`, drawn as `sumo._generate_network` draws it."""
-    rng = sumo._network_rng(config, "val", index)
+    """The .net.xml of val network `index`, drawn as `sumo.generate_network` draws it."""
+    rng = sumo.network_rng(config, "val", index)
     weights = np.array(config.network_weights, np.float64)
     kind = config.network_kinds[int(rng.choice(len(weights), p=weights / weights.sum()))]
     return sumo_networks.build_net(sumo_networks.make_network(kind, rng), folder)

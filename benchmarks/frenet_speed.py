@@ -149,7 +149,7 @@ def main(_):
     def search_only(points, line):
         # Stage 1 of to_frenet alone (the nearest segment, no foot point), to show its share.
         frame = frenet.make_frame(line)
-        return frenet._nearest_segment(frame, points[:, 0], points[:, 1])
+        return frenet.nearest_segment(frame, points[:, 0], points[:, 1])
 
     search = jax.jit(jax.vmap(jax.vmap(search_only, in_axes=(None, 0))))
 

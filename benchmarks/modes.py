@@ -58,7 +58,7 @@ def _model_view(r: zoo.Restored):
 
 
 def _output_view(entry: benchmark.Entry, prior):
-    variant = "gs" if entry.wrapped else benchmark.CARTESIAN
+    variant = "gs" if entry.wrapped else benchmark.UNWRAPPED
 
     def one(scene, lines, graph):
         pred = benchmark.predictions(entry, (variant,), prior, scene, lines, graph)[variant]

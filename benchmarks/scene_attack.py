@@ -24,19 +24,15 @@ original and the three perturbations) and qualitative.png (predictions on it).
 
 from __future__ import annotations
 
-import csv
-import dataclasses
-import json
-import math
 import time
 from pathlib import Path
 
 import jax
 from absl import app, flags
 
-from sdwrap import benchmark, console, zoo
+from sdwrap import benchmark, console, report, zoo
 from sdwrap.data.shards import ShardReader
-from sdwrap.training.data import epoch_batches, prepared_shards
+from sdwrap.training.data import prepared_shards
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list(
@@ -89,18 +85,6 @@ def _rows(names: list[str], wants_sd: bool) -> list[str]:
     return names
 
 
-def _write(results: benchmark.Results, tables: str, out: Path) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "tables.md").write_text(tables + "\n")
-    rows = benchmark.records_of(results)
-    (out / "results.json").write_text(json.dumps(rows, indent=2, default=float))
-    fields = sorted({k for r in rows for k in r}, key=lambda k: (k not in rows[0], k))
-    with (out / "results.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fields)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def main(argv):
     del argv
     unknown = [n for n in FLAGS.models if n not in zoo.BASELINES + zoo.PREDICTORS]
@@ -118,41 +102,24 @@ def main(argv):
     names = _rows(FLAGS.models, wants_sd)
     entries = [zoo.entry(name, reader, FLAGS.runs) for name in names]
     prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None
-    variants = ["gs", "up_all"]
-    if FLAGS.table in ("ablation", "all"):
-        variants += ["privileged", "ls", "km", "up"]
-    batches = epoch_batches(reader, batch_size, shuffle=False, pad_remainder=True)
-    batches = (b for i, b in enumerate(batches) if i < math.ceil(scenes / batch_size))
+    variants = report.ABLATION_VARIANTS if FLAGS.table != "main" else report.MAIN_VARIANTS[:2]
     began = time.perf_counter()
     results = benchmark.run(
-        entries, batches, variants=variants, prior=prior, workers=FLAGS.workers,
-        progress=FLAGS.progress, total=scenes,
+        entries, report.first_batches(reader, scenes, batch_size), variants=variants,
+        prior=prior, workers=FLAGS.workers, progress=FLAGS.progress, total=scenes,
     )  # fmt: skip
     seconds = time.perf_counter() - began
     where = f"{source} {FLAGS.split}" if source == "sumo" else FLAGS.data
-    parts = [
+    header = (
         f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s "
         f"({jax.device_count()} {jax.default_backend()} device(s)); lane prior: "
         f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}. "
         f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
-    ]
-    main_results = _select(results, ("gs", "up_all", benchmark.CARTESIAN))
-    if FLAGS.table in ("main", "all"):
-        parts += ["## Table I: original scenes", benchmark.markdown(*benchmark.table_original(
-            main_results))]  # fmt: skip
-        for reduce, what in (
-            ("worst", "worst case per scene over the 18 powers"),
-            ("mean", "mean over the 18 powers"),
-        ):
-            table = benchmark.table_attacks(main_results, reduce)
-            parts += [f"## Table II: perturbed scenes, {what}", benchmark.markdown(*table)]
-    if FLAGS.table in ("ablation", "all"):
-        parts += ["## Appendix table: aggregation variants on original scenes",
-                  benchmark.markdown(*benchmark.table_original(results))]  # fmt: skip
-    tables = "\n\n".join(parts)
+    )
+    tables = report.paper_tables(results, FLAGS.table, header)
     print(tables)
     out = Path(FLAGS.output_dir)
-    _write(results, tables, out)
+    report.write_results(results, tables, out)
     if FLAGS.figures:
         from sdwrap.figures import perturbation_figure, qualitative_figure
 
@@ -161,11 +128,6 @@ def main(argv):
         qualitative_figure(example, entries, prior, out / "qualitative.png", power=5)
     print(f"\nwrote {out}/tables.md, results.csv, results.json" + (
         ", fig3_perturbations.png, qualitative.png" if FLAGS.figures else ""))  # fmt: skip
-
-
-def _select(results: benchmark.Results, variants) -> benchmark.Results:
-    keep = {e: tuple(v for v in vs if v in variants) for e, vs in results.variants.items()}
-    return dataclasses.replace(results, variants=keep)
 
 
 if __name__ == "__main__":

@@ -30,9 +30,10 @@ from absl import app, flags
 from sdwrap import aggregate, console, frenet
 from sdwrap.centrelines import find_centrelines
 from sdwrap.data import sumo
+from sdwrap.frenet import usable_centrelines
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.scene import build_scene, to_device
-from sdwrap.wrapper import Candidates, predict_in_frame, usable_centrelines, wrap_predict
+from sdwrap.wrapper import Candidates, predict_in_frame, wrap_predict
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("models", ["ca_sd", "lanegcn_sd", "mpp_sd"], "wrapped models to time")

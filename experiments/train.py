@@ -22,14 +22,13 @@ from pathlib import Path
 
 from absl import app, flags
 
-from sdwrap import benchmark, console, zoo
+from sdwrap import console, report, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
 from sdwrap.disk import NoSpaceError
 from sdwrap.evaluate import BASELINES, evaluate_baseline
 from sdwrap.training import CheckpointError, distributed
-from sdwrap.training.data import epoch_batches
 from sdwrap.training.lock import WorkdirLocked
 
 FLAGS = flags.FLAGS
@@ -118,23 +117,14 @@ def train_learned(name: str) -> dict[str, float]:
 
 
 def perturbed_report(name: str, workdir, reader: ShardReader, prior) -> None:
-    """Original and scene-attack metrics of the trained model on the first `--report_scenes`
-    val scenes, beside its Cartesian counterpart if that is trained, else beside CA."""
-    family, frame, _ = zoo.split_name(name)
+    """The report on the first `--report_scenes` val scenes, beside the Cartesian counterpart if
+    that is trained, else beside CA."""
+    family, _, _ = zoo.parse_model_name(name)
     rivals = [family] if name != family and zoo.trained(family) else ["ca"]
     entries = [zoo.entry(name, reader, config=FLAGS.config, workdir=workdir)]
     entries += [zoo.entry(r, reader, config=FLAGS.config) for r in rivals]
-    count = min(FLAGS.report_scenes, len(reader))
-    size = min(16, count)
-    batches = epoch_batches(reader, size, shuffle=False, pad_remainder=True)
-    batches = itertools.islice(batches, -(-count // size))
-    results = benchmark.run(
-        entries, batches, variants=("gs",), prior=prior, progress=FLAGS.progress, total=count
-    )
-    print(f"\n## {results.num_scenes} val scenes, original (K-hat = 6; SD models with GS)")
-    print(benchmark.markdown(*benchmark.table_original(results)))
-    print("\n## Perturbed (worst case per scene over the 18 powers)")
-    print(benchmark.markdown(*benchmark.table_attacks(results)))
+    print(report.perturbed_report(entries, reader, prior, FLAGS.report_scenes,
+                                  progress=FLAGS.progress))  # fmt: skip
 
 
 def main(argv):

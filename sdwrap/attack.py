@@ -45,8 +45,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from sdwrap.scene import Scene
-from sdwrap.validate import check_finite
+from sdwrap import metrics
+from sdwrap.checks import check_finite
+from sdwrap.scene import Prediction, Scene
 
 __all__ = [
     "ATTACKS",
@@ -60,6 +61,7 @@ __all__ = [
     "perturb_scene",
     "shear",
     "speed_limit",
+    "perturbed_metrics",
     "unshear",
 ]
 
@@ -265,6 +267,35 @@ def unshear(xy, attack, power, *, config: AttackConfig = AttackConfig()) -> jax.
     return _shear_jit(xy, attack_index(attack), -jnp.asarray(power), config)
 
 
+def perturbed_metrics(
+    prediction: Prediction,
+    perturbed: Scene,
+    attack,
+    power,
+    original_edges,
+    original_edge_mask,
+    *,
+    config: AttackConfig = AttackConfig(),
+) -> dict[str, jax.Array]:
+    """`metrics.prediction_metrics` of a prediction made in a perturbed scene, by scene-attack's
+    protocol: displacement metrics against the perturbed scene's pseudo ground truth, off-road
+    metrics (ORP, SOR, HOR) of the trajectories mapped back by `unshear` onto the ORIGINAL
+    drivable area (edges [..., E, 2, 2] and mask [..., E] of the unperturbed scene).
+
+    `attack` may be a traced index (`attack_index`) and `power` a traced scalar, so that one
+    compilation serves every attack and power.
+    """
+    out = metrics.prediction_metrics(prediction, perturbed, off_road=False)
+    back = unshear(prediction.trajectories, attack, power, config=config)
+    out.update(
+        metrics.off_road_metrics(
+            back, prediction.probabilities, prediction.mode_mask, original_edges,
+            original_edge_mask,
+        )
+    )  # fmt: skip
+    return out
+
+
 def _shear(xy, kind, power, cfg: AttackConfig) -> jax.Array:
     # f is odd in P, so the inverse shear is the shear with -P.
     xy = jnp.asarray(xy)
@@ -461,7 +492,7 @@ def perturb_scene(
       (perturbed scene, `AttackInfo`), jax leaves of the input's shapes and dtypes.
 
     Raises:
-      ValueError naming `attack` or `power`, or `sdwrap.validate.InputError` naming the scene
+      ValueError naming `attack` or `power`, or `sdwrap.checks.InputError` naming the scene
       field that has a non-finite valid coordinate (checked when the leaves are concrete).
     """
     kind = attack_index(attack)

@@ -28,7 +28,6 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -40,7 +39,8 @@ from sdwrap.training.data import stack_graphs
 from sdwrap.wrapper import wrap_predict
 
 ORIGINAL = "original"
-CARTESIAN = "-"
+# The variant key of an unwrapped (Cartesian) entry: its own prediction, no aggregation.
+UNWRAPPED = "-"
 # Metrics whose worst case is their maximum over powers; the others are averaged.
 WORST_IS_MAX = ("min_ade", "ade_at_min_fde", "min_fde", "mr1", "orp", "sor", "hor")
 # Metrics of the most probable mode alone: undefined for an entry whose modes are not ranked.
@@ -70,7 +70,7 @@ Prior = Callable[[Scene, Centrelines], jax.Array]
 def predictions(entry: Entry, variants, prior: Prior | None, scene, lines, graph):
     """{variant: Prediction} of one entry on one scene."""
     if not entry.wrapped:
-        return {CARTESIAN: entry.predict(scene, graph)}
+        return {UNWRAPPED: entry.predict(scene, graph)}
     c = wrap_predict(
         lambda s: entry.predict(s, graph), scene, lines.xy, lines.point_mask, lines.mask
     )
@@ -104,18 +104,10 @@ def make_attack_step(entry: Entry, variants, prior: Prior | None):
 
     def one(scene, lines, graph, kind, power, edges, edge_mask):
         preds = predictions(entry, variants, prior, scene, lines, graph)
-        out = {}
-        for v, p in preds.items():
-            # Off-road is checked on the original map below, not on the perturbed edges.
-            no_map = scene.replace(
-                drivable_edges=scene.drivable_edges[:1],
-                drivable_edge_mask=jnp.zeros_like(scene.drivable_edge_mask[:1]),
-            )
-            m = metrics.prediction_metrics(p, no_map)
-            back = attack.unshear(p.trajectories, kind, power)
-            m.update(metrics.off_road_metrics(back, p.probabilities, p.mode_mask, edges, edge_mask))
-            out[v] = m
-        return out
+        return {
+            v: attack.perturbed_metrics(p, scene, kind, power, edges, edge_mask)
+            for v, p in preds.items()
+        }
 
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, 0, 0, 0)))
 
@@ -245,7 +237,7 @@ def run(
         key: {k: np.concatenate([r[k] for r in parts]) for k in parts[0]}
         for key, parts in rows.items()
     }
-    used = {e.name: (CARTESIAN,) if not e.wrapped else tuple(variants) for e in entries}
+    used = {e.name: (UNWRAPPED,) if not e.wrapped else tuple(variants) for e in entries}
     unranked = frozenset(e.name for e in entries if not e.ranked)
     return Results(values, used, count, prior is not None, unranked)
 
@@ -267,7 +259,7 @@ def batch_graphs(entry: Entry, scenes, b: int):
 # Tables.
 
 VARIANT_LABELS = {
-    CARTESIAN: ("-", "6"),
+    UNWRAPPED: ("-", "6"),
     "privileged": ("privileged", "6"),
     "up_all": ("uniform / all", "N·6"),
     "gs": ("greedy-sampling", "6"),
@@ -324,7 +316,7 @@ def table_attacks(results: Results, reduce: str = "worst") -> tuple[list[str], l
         header += [f"{a} {t}" for _, t in TABLE2_METRICS]
     body = []
     for entry, v in _cells(results):
-        row = [entry if v == CARTESIAN else f"{entry} ({variant_label(v, results.lane_prior)[0]})",
+        row = [entry if v == UNWRAPPED else f"{entry} ({variant_label(v, results.lane_prior)[0]})",
                variant_label(v, results.lane_prior)[1]]  # fmt: skip
         for a in attacks:
             s = results.summary(entry, v, a, reduce)

@@ -62,7 +62,7 @@ def fit_data(pred: Prediction, future_xy, future_valid) -> dict[str, jax.Array]:
     Returns log_probs (K,), mode_mask (K,), best () (the min-FDE valid mode), ok () (a valid
     ground-truth step and a valid mode exist).
     """
-    _, fde, defined = metrics._mode_errors(
+    _, fde, defined = metrics.mode_errors(
         pred.trajectories, future_xy, future_valid, pred.mode_mask
     )
     mask = jnp.asarray(pred.mode_mask, bool)

@@ -62,9 +62,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from sdwrap.checks import check_finite
 from sdwrap.frenet import to_frenet
 from sdwrap.scene import Scene
-from sdwrap.validate import check_finite
 
 _TIE_DISTANCE_M = 1e-3
 _TURN_ROUNDING_RAD = 1e-3

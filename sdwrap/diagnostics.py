@@ -33,7 +33,7 @@ def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Arra
     """
     traj = jnp.asarray(prediction.trajectories, jnp.float32)
     mask = jnp.asarray(prediction.mode_mask).astype(bool)
-    _, fde, defined = metrics._mode_errors(traj, scene.future_xy[0], scene.future_valid[0], mask)
+    _, fde, defined = metrics.mode_errors(traj, scene.future_xy[0], scene.future_valid[0], mask)
     fde = jnp.where(mask, fde, jnp.inf)
     defined = defined & jnp.any(mask)
     one_hot, _ = metrics.top1_mode(prediction.probabilities, mask)

@@ -14,26 +14,23 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from sdwrap import metrics
+from sdwrap import baselines, metrics
 from sdwrap.centrelines import CentrelineConfig, find_centrelines
-from sdwrap.models.constant_acceleration import constant_acceleration, constant_acceleration_sd
 from sdwrap.scene import Scenario, SceneConfig, build_scene, stack_scenes
 
-BASELINES = ("ca", "ca_sd")
+BASELINES = baselines.NAMES
 
 
 def _baseline_step(model: str) -> Callable:
     if model == "ca":
         return jax.jit(
-            jax.vmap(
-                lambda scene, *_: metrics.prediction_metrics(constant_acceleration(scene), scene)
-            )
+            jax.vmap(lambda scene, *_: metrics.prediction_metrics(baselines.ca(scene), scene))
         )
     if model == "ca_sd":
 
         def one(scene, xy, point_mask, mask):
             return metrics.prediction_metrics(
-                constant_acceleration_sd(scene, xy, point_mask, mask), scene
+                baselines.constant_acceleration_sd(scene, xy, point_mask, mask), scene
             )
 
         return jax.jit(jax.vmap(one))

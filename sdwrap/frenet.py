@@ -298,7 +298,7 @@ def _clamp_to_segment(lam, k, last):
     return jnp.clip(lam, jnp.where(k == 0, -jnp.inf, 0.0), jnp.where(k == last, jnp.inf, 1.0))
 
 
-def _nearest_segment(frame: FrenetFrame, px, py):
+def nearest_segment(frame: FrenetFrame, px, py):
     """Index of the nearest segment per point: fori_loop with a packed (d^2, rank) int32 key."""
     num_segments = frame.seg_length.shape[0]
     bits = math.ceil(math.log2(2 * num_segments))
@@ -323,7 +323,7 @@ def _nearest_segment(frame: FrenetFrame, px, py):
     # (the public functions upcast float16 / bfloat16, whose 16-bit patterns would not fit).
     key_types = {np.dtype(np.float32): jnp.int32, np.dtype(np.float64): jnp.int64}
     if np.dtype(px.dtype) not in key_types:
-        raise TypeError(f"_nearest_segment: points of dtype {px.dtype}; expected float32/64")
+        raise TypeError(f"nearest_segment: points of dtype {px.dtype}; expected float32/64")
     key_type = key_types[np.dtype(px.dtype)]
     rank = rank.astype(key_type)
 
@@ -586,7 +586,7 @@ def _frame_arguments(fn, centreline, mask, origin):
 def _project_points(frame: FrenetFrame, points) -> tuple[jax.Array, jax.Array]:
     """`project` on checked (..., 2) points of the frame's dtype."""
     px, py = points[..., 0].reshape(-1), points[..., 1].reshape(-1)
-    nearest = _nearest_segment(frame, px, py)
+    nearest = nearest_segment(frame, px, py)
     s, d, yaw = _project_in_chunks(frame, px, py, nearest)
     nan = jnp.asarray(jnp.nan, s.dtype)
     s = jnp.where(frame.valid, s, nan)
@@ -711,6 +711,18 @@ def polyline_curvature(xy, mask) -> jax.Array:
     kappa = jnp.where(ok, _safe_div(turn, mean_len), 0.0)
     zero = jnp.zeros(1, kappa.dtype)
     return jnp.concatenate([zero, kappa, zero])
+
+
+def usable_centrelines(xy, point_mask, mask):
+    """Padded or degenerate centrelines are replaced by a straight dummy line and masked out, so
+    that no NaN is ever formed (NaN would also poison gradients through the masks)."""
+    xy, point_mask = jnp.asarray(xy), jnp.asarray(point_mask)
+    valid = jnp.asarray(mask) & jax.vmap(frame_is_valid)(xy, point_mask)
+    m = xy.shape[-2]
+    dummy = jnp.stack([jnp.linspace(-1.0, 1.0, m), jnp.zeros(m)], -1).astype(xy.dtype)
+    xy = jnp.where(valid[:, None, None], xy, dummy)
+    point_mask = jnp.where(valid[:, None], point_mask, True)
+    return xy, point_mask, valid
 
 
 def scene_to_frenet(scene: Scene, centreline, mask=None) -> Scene:

@@ -163,7 +163,7 @@ def renormalise_probabilities(probabilities: jax.Array, mode_mask: jax.Array) ->
 # Displacement metrics.
 
 
-def _mode_errors(trajectories, gt, gt_valid, mode_mask=None):
+def mode_errors(trajectories, gt, gt_valid, mode_mask=None):
     """Per-mode ADE [..., K] and FDE [..., K] (at the last valid gt step), and whether the
     example has any valid gt step [...]; checks the shapes (of `mode_mask` too, if given)."""
     traj = _float(trajectories)
@@ -208,7 +208,7 @@ def min_ade(
     Returns:
       [...] minADE [m]; NaN without a valid gt step or a valid mode.
     """
-    ade, _, defined = _mode_errors(trajectories, gt, gt_valid, mode_mask)
+    ade, _, defined = mode_errors(trajectories, gt, gt_valid, mode_mask)
     return _min_over_modes(ade, mode_mask, defined)
 
 
@@ -226,7 +226,7 @@ def min_fde(
     Returns:
       [...] minFDE [m]; NaN without a valid gt step or a valid mode.
     """
-    _, fde, defined = _mode_errors(trajectories, gt, gt_valid, mode_mask)
+    _, fde, defined = mode_errors(trajectories, gt, gt_valid, mode_mask)
     return _min_over_modes(fde, mode_mask, defined)
 
 
@@ -253,7 +253,7 @@ def ade_at_min_fde(
       [...] ADE [m] of the min-FDE mode (the first such mode on ties); NaN without a valid gt
       step or a valid mode.
     """
-    ade, fde, defined = _mode_errors(trajectories, gt, gt_valid, mode_mask)
+    ade, fde, defined = mode_errors(trajectories, gt, gt_valid, mode_mask)
     return _ade_at_min_fde(ade, fde, mode_mask, defined)
 
 
@@ -288,7 +288,7 @@ def miss_rate_top1(
     batch, k, _ = _check_trajectories(jnp.asarray(trajectories))
     _check_per_mode("probabilities", jnp.asarray(probabilities), batch, k)
     _check_per_mode("mode_mask", jnp.asarray(mode_mask), batch, k)
-    _, fde, defined = _mode_errors(trajectories, gt, gt_valid)
+    _, fde, defined = mode_errors(trajectories, gt, gt_valid)
     one_hot, has_mode = top1_mode(probabilities, mode_mask)
     return _miss_top1(fde, one_hot, has_mode, defined, threshold_m)
 
@@ -634,6 +634,7 @@ def prediction_metrics(
     *,
     miss_threshold_m: float = 2.0,
     edge_chunk: int = 32,
+    off_road: bool = True,
 ) -> dict[str, jax.Array]:
     """All per-scene metrics of the TV (agent 0) for one scene or a batch of scenes.
 
@@ -647,6 +648,9 @@ def prediction_metrics(
       scene: a `Scene` with the same leading dims `...` (none for one scene, (B,) for a batch).
       miss_threshold_m: MR1 threshold [m].
       edge_chunk: static, see `on_drivable_area`.
+      off_road: static; False leaves out 'orp', 'sor' and 'hor' (and the drivable-area test,
+        the costly part), for a caller that checks the off-road metrics against another map
+        with `off_road_metrics` (the scene attack checks them on the original one).
 
     Returns:
       dict of [...] arrays: 'min_ade', 'ade_at_min_fde', 'min_fde' [m], 'mr1' (0/1), 'orp'
@@ -672,19 +676,21 @@ def prediction_metrics(
     gt = future[..., 0, :, :]
     gt_valid = jnp.asarray(scene.future_valid)[..., 0, :]
 
-    ade, fde, defined = _mode_errors(traj, gt, gt_valid)
+    ade, fde, defined = mode_errors(traj, gt, gt_valid)
     one_hot, has_mode = top1_mode(probabilities, mode_mask)
-    return {
+    out = {
         "min_ade": _min_over_modes(ade, mode_mask, defined),
         "ade_at_min_fde": _ade_at_min_fde(ade, fde, mode_mask, defined),
         "min_fde": _min_over_modes(fde, mode_mask, defined),
         "mr1": _miss_top1(fde, one_hot, has_mode, defined, miss_threshold_m),
         "mied": mied(traj, mode_mask),
-        **off_road_metrics(
+    }
+    if off_road:
+        out.update(off_road_metrics(
             traj, probabilities, mode_mask, scene.drivable_edges, scene.drivable_edge_mask,
             edge_chunk=edge_chunk,
-        ),
-    }  # fmt: skip
+        ))  # fmt: skip
+    return out
 
 
 def off_road_metrics(

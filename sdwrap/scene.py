@@ -23,6 +23,8 @@ import numpy as np
 import shapely
 from flax import struct
 
+from sdwrap import checks
+
 
 class AgentType(enum.IntEnum):
     VEHICLE = 0
@@ -46,6 +48,24 @@ class Lane:
     right_neighbour: str | None = None
     width_m: float = 3.5
     is_intersection: bool = False
+
+    def validate(self, where: str = "") -> None:
+        """Raise `sdwrap.checks.InputError` naming the field: a finite polyline of at least two
+        distinct points, links that are lane ids (str), a positive finite width. Links to lanes
+        missing from the map are allowed (a cropped map has them); `build_scene` drops them."""
+        name = f"{where}lane {self.lane_id}"
+        checks.validate_polyline(f"{name} centreline_xy", self.centreline_xy)
+        for field in ("successors", "predecessors"):
+            links = getattr(self, field)
+            if not isinstance(links, tuple | list) or not all(isinstance(x, str) for x in links):
+                raise checks.InputError(
+                    f"{name} {field} is {links!r}: expected a tuple of lane ids"
+                )
+        for field in ("left_neighbour", "right_neighbour"):
+            other = getattr(self, field)
+            if other is not None and not isinstance(other, str):
+                raise checks.InputError(f"{name} {field} is {other!r}: expected a lane id or None")
+        checks.check_positive(f"{name} width_m", self.width_m)
 
 
 @dataclasses.dataclass
@@ -77,6 +97,49 @@ class Scenario:
     @property
     def current_step(self) -> int:
         return self.num_history - 1
+
+    def validate(self) -> None:
+        """Raise `sdwrap.checks.InputError` naming the field and index of the first problem:
+        shapes, a TV index and history length in range, a positive finite `dt_s`, finite
+        positions (and headings) wherever valid, known agent types, usable lanes and a shapely
+        drivable area."""
+        where = f"scenario {self.scenario_id}: "
+        xy = np.asarray(self.tracks_xy)
+        valid = np.asarray(self.tracks_valid, bool)
+        if xy.ndim != 3 or xy.shape[-1] != 2:
+            raise checks.InputError(f"{where}tracks_xy has shape {xy.shape}; expected (A, T, 2)")
+        if valid.shape != xy.shape[:2]:
+            raise checks.InputError(
+                f"{where}tracks_valid has shape {valid.shape}; expected {xy.shape[:2]}"
+            )
+        checks.check_index(f"{where}tv_index", self.tv_index, xy.shape[0], "an agent")
+        if isinstance(self.num_history, bool) or not isinstance(self.num_history, int | np.integer):
+            raise checks.InputError(f"{where}num_history is {self.num_history!r}: expected an int")
+        if not 0 < self.num_history <= xy.shape[1]:
+            raise checks.InputError(
+                f"{where}num_history {self.num_history} out of range 1..{xy.shape[1]}"
+            )
+        checks.check_positive(f"{where}dt_s", self.dt_s)
+        checks.check_finite(f"{where}tracks_xy", xy, valid)
+        if self.tracks_heading is not None:
+            heading = np.asarray(self.tracks_heading)
+            if heading.shape != valid.shape:
+                raise checks.InputError(
+                    f"{where}tracks_heading has shape {heading.shape}; expected {valid.shape}"
+                )
+            checks.check_finite(f"{where}tracks_heading", heading, valid)
+        types = np.asarray(self.agent_types)
+        if types.shape != (xy.shape[0],):
+            raise checks.InputError(
+                f"{where}agent_types has shape {types.shape}; expected ({xy.shape[0]},)"
+            )
+        checks.check_members(f"{where}agent_types", types, AgentType)
+        for lane_id, lane in self.lanes.items():
+            if lane.lane_id != lane_id:
+                raise checks.InputError(f"{where}lanes[{lane_id!r}] holds lane {lane.lane_id!r}")
+            lane.validate(where)
+        if not isinstance(self.drivable_area, shapely.Geometry):
+            raise checks.InputError(f"{where}drivable_area is not a shapely geometry")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +208,34 @@ class Scene:
     origin_hi: jax.Array
     origin_lo: jax.Array
     yaw: jax.Array
+
+    def validate(self) -> None:
+        """Raise `sdwrap.checks.InputError` naming the field and index of the first problem in
+        ONE scene (no batch axis): a valid TV at index 0 and the current step, finite values
+        wherever the masks say valid, a finite frame (origin, yaw), known agent types and lane
+        links that are -1 or a lane index."""
+        a = np.asarray(self.agent_xy)
+        if a.ndim != 3:
+            raise checks.InputError(
+                f"scene.agent_xy has shape {a.shape}; validate one scene, not a batch"
+            )
+        if not bool(np.asarray(self.agent_mask)[0]) or not bool(
+            np.asarray(self.agent_valid)[0, -1]
+        ):
+            raise checks.InputError("scene has no valid TV at agent index 0 and the current step")
+        checks.check_finite("scene.agent_xy", self.agent_xy, self.agent_valid)
+        checks.check_finite("scene.agent_velocity", self.agent_velocity, self.agent_valid)
+        checks.check_finite("scene.agent_heading", self.agent_heading, self.agent_valid)
+        checks.check_finite("scene.future_xy", self.future_xy, self.future_valid)
+        checks.check_finite("scene.lane_xy", self.lane_xy, self.lane_point_mask)
+        checks.check_finite("scene.lane_orientation", self.lane_orientation, self.lane_point_mask)
+        checks.check_finite("scene.drivable_edges", self.drivable_edges, self.drivable_edge_mask)
+        for name in ("origin_hi", "origin_lo", "yaw"):
+            checks.check_finite(f"scene.{name}", np.atleast_1d(getattr(self, name)))
+        checks.check_members("scene.agent_type", self.agent_type, AgentType, self.agent_mask)
+        num_lanes = np.asarray(self.lane_mask).shape[0]
+        for name in ("lane_successors", "lane_predecessors", "lane_left", "lane_right"):
+            checks.check_links(f"scene.{name}", getattr(self, name), num_lanes, self.lane_mask)
 
     @property
     def tv_history(self) -> jax.Array:
@@ -384,9 +475,7 @@ def build_scene(scenario: Scenario, config: SceneConfig = SceneConfig()) -> Scen
     `max_lanes` pieces are kept. The drivable area is clipped to the crop box and its boundary
     edges are split to at most `max_drivable_edge_m` (within the `max_drivable_edges` budget).
     """
-    from sdwrap.validate import validate_scenario  # local: validate imports this module
-
-    validate_scenario(scenario)
+    scenario.validate()
     cfg = config
     origin, yaw = tv_pose(scenario)
     th, t_now = scenario.num_history, scenario.current_step

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from sdwrap import frenet
+from sdwrap.frenet import usable_centrelines
 from sdwrap.scene import Prediction, Scene
 
 
@@ -34,18 +35,6 @@ class Candidates:
     probabilities: jax.Array
     mode_mask: jax.Array
     centreline_mask: jax.Array
-
-
-def usable_centrelines(xy, point_mask, mask):
-    """Padded or degenerate centrelines are replaced by a straight dummy line and masked out, so
-    that no NaN is ever formed (NaN would also poison gradients through the masks)."""
-    xy, point_mask = jnp.asarray(xy), jnp.asarray(point_mask)
-    valid = jnp.asarray(mask) & jax.vmap(frenet.frame_is_valid)(xy, point_mask)
-    m = xy.shape[-2]
-    dummy = jnp.stack([jnp.linspace(-1.0, 1.0, m), jnp.zeros(m)], -1).astype(xy.dtype)
-    xy = jnp.where(valid[:, None, None], xy, dummy)
-    point_mask = jnp.where(valid[:, None], point_mask, True)
-    return xy, point_mask, valid
 
 
 def predict_in_frame(predict: Callable[[Scene], Prediction], scene: Scene, line, line_mask):

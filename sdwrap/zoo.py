@@ -11,11 +11,11 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+from sdwrap import baselines
 from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
 from sdwrap.models.base import Model
-from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.training import Checkpoints, TrainConfig, restore_params, train
 from sdwrap.training.data import prepared_shards
 from sdwrap.training.loop import load_calibration, restore_run
@@ -70,7 +70,7 @@ DISPLAY = {
 }
 
 
-def split_name(name: str) -> tuple[str, str, str]:
+def parse_model_name(name: str) -> tuple[str, str, str]:
     """'mpp_sd' -> ('mpp', 'sd', 'full'): family, training frame, history option."""
     for family in FAMILIES:
         for suffix, (frame, history) in VARIANTS.items():
@@ -82,7 +82,7 @@ def split_name(name: str) -> tuple[str, str, str]:
 def display_name(name: str) -> str:
     if name in DISPLAY:
         return DISPLAY[name]
-    family, _, _ = split_name(name)
+    family, _, _ = parse_model_name(name)
     return DISPLAY[family] + name[len(family) :].replace("_", "-").upper()
 
 
@@ -103,7 +103,7 @@ def run_dir(name: str, runs: str | Path = DEFAULT_RUNS) -> Path:
 
 
 def train_config(name: str, config: str = "small", **overrides) -> TrainConfig:
-    key = name if name == "lane_scorer" else split_name(name)[0]
+    key = name if name == "lane_scorer" else parse_model_name(name)[0]
     table = PAPER_TRAIN_CONFIGS if config == "paper" else TRAIN_CONFIGS
     if key not in table:
         raise ValueError(f"no {config} training config for {name!r}")
@@ -114,14 +114,14 @@ def task(name: str, config: str = "small", prior: Prior | None = None):
     """The training `Task` of a named model (SD predictors validate with `prior` for GS)."""
     if name == "lane_scorer":
         return lane_scorer_task()[0]
-    family, frame, history = split_name(name)
+    family, frame, history = parse_model_name(name)
     return predictor_task(model(family, config), frame=frame, history=history, prior=prior,
                           name=name)  # fmt: skip
 
 
 def calibrates(name: str) -> bool:
     """Whether the named model's probabilities get a fitted temperature (LaneGCN's do)."""
-    return name in PREDICTORS and model(split_name(name)[0]).calibrate_probabilities
+    return name in PREDICTORS and model(parse_model_name(name)[0]).calibrate_probabilities
 
 
 def trained(name: str, runs: str | Path = DEFAULT_RUNS) -> bool:
@@ -216,7 +216,7 @@ def restored(
 ) -> Restored:
     """A learned predictor from the newest good checkpoint in `workdir` (default
     `<runs>/<name>`); FileNotFoundError without a checkpoint or its calibration."""
-    family, frame, history = split_name(name)
+    family, frame, history = parse_model_name(name)
     net = model(family, config)
     workdir = Path(workdir) if workdir else run_dir(name, runs)
     found = restore_run(task(name, config), reader, workdir, train_config(name, config))
@@ -244,12 +244,10 @@ def entry(
     """The benchmark `Entry` of a named model (learned ones from the newest checkpoint in
     `workdir`, by default `<runs>/<name>`)."""
     if name == "ca":
-        return Entry(
-            DISPLAY[name], lambda scene, graph: constant_acceleration(scene), False, ranked=False
-        )
+        return Entry(DISPLAY[name], lambda scene, graph: baselines.ca(scene), False, ranked=False)
     if name == "ca_sd":
         return Entry(
-            DISPLAY[name], lambda scene, graph: constant_acceleration(scene, ALONG_CENTRELINE),
+            DISPLAY[name], lambda scene, graph: baselines.ca_in_frame(scene),
             True, ranked=False,
         )  # fmt: skip
     return restored(name, reader, runs, config, workdir).entry()

@@ -26,6 +26,7 @@ from roads import AV2_SAMPLE, graph, line
 
 from sdwrap import attack as at
 from sdwrap.centrelines import find_centrelines
+from sdwrap.checks import InputError
 from sdwrap.metrics import on_drivable_area
 from sdwrap.scene import (
     AgentType,
@@ -35,7 +36,6 @@ from sdwrap.scene import (
     polyline_yaw,
     stack_scenes,
 )
-from sdwrap.validate import InputError
 
 B = 5.0
 POWERS = at.SIGNED_POWERS

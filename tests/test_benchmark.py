@@ -49,11 +49,11 @@ def test_per_power_results_match_a_direct_computation(smooth_turn_results):
         back, pred.probabilities, pred.mode_mask, scene.drivable_edges, scene.drivable_edge_mask
     )
     direct = metrics.prediction_metrics(pred, perturbed)
-    cell = results.values[("CA", benchmark.CARTESIAN, "smooth_turn")]
+    cell = results.values[("CA", benchmark.UNWRAPPED, "smooth_turn")]
     assert cell["orp"].shape == (2, len(attack.SIGNED_POWERS))
     np.testing.assert_allclose(cell["orp"][0, g], float(orp), atol=1e-6)
     np.testing.assert_allclose(cell["min_ade"][0, g], float(direct["min_ade"]), atol=1e-4)
-    original = results.values[("CA", benchmark.CARTESIAN, benchmark.ORIGINAL)]
+    original = results.values[("CA", benchmark.UNWRAPPED, benchmark.ORIGINAL)]
     unperturbed = metrics.prediction_metrics(constant_acceleration(scene), scene)
     np.testing.assert_allclose(original["orp"][0], float(unperturbed["orp"]), atol=1e-6)
 
@@ -132,3 +132,24 @@ def test_the_script_names_the_rows_it_offers_on_a_typo():
     )  # fmt: skip
     assert done.returncode != 0
     assert "lanegcn_xx" in done.stderr and "lanegcn_sd" in done.stderr and "mpp_nh" in done.stderr
+
+
+def test_the_paper_tables_and_files_come_from_the_library(smooth_turn_results, tmp_path):
+    """What `benchmarks/scene_attack.py` prints and writes, called as library functions."""
+    from sdwrap import report
+
+    results, _ = smooth_turn_results
+    main = report.paper_tables(results, "main", "# header")
+    assert main.startswith("# header")
+    assert "## Table I: original scenes" in main and "mean over the 18 powers" in main
+    assert "Appendix" not in main and "| CA-SD " in main
+    with pytest.raises(ValueError, match="table 'nope'"):
+        report.paper_tables(results, "nope", "")
+    out = report.write_results(results, main, tmp_path / "out")
+    records = json.loads((out / "results.json").read_text())
+    assert {(r["model"], r["setting"]) for r in records} >= {
+        ("CA", "original"),
+        ("CA-SD", "smooth_turn"),
+    }
+    assert (out / "tables.md").read_text().strip() == main
+    assert (out / "results.csv").read_text().count("\n") == len(records) + 1

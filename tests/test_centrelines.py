@@ -39,6 +39,7 @@ from roads import (
 )
 
 from sdwrap import metrics
+from sdwrap.baselines import constant_acceleration_sd
 from sdwrap.centrelines import (
     CentrelineConfig,
     Centrelines,
@@ -46,7 +47,6 @@ from sdwrap.centrelines import (
     training_centreline,
 )
 from sdwrap.data.av2 import load_scenario
-from sdwrap.models.constant_acceleration import constant_acceleration_sd
 from sdwrap.scene import (
     AgentType,
     build_scene,

@@ -9,12 +9,9 @@ import pytest
 from roads import NUM_FUTURE, SPEED_MPS, arc, graph, lane_area, line, scenario, then_straight
 
 from sdwrap import metrics
+from sdwrap.baselines import constant_acceleration_sd
 from sdwrap.centrelines import find_centrelines
-from sdwrap.models.constant_acceleration import (
-    constant_acceleration,
-    constant_acceleration_sd,
-    current_motion,
-)
+from sdwrap.models.constant_acceleration import constant_acceleration, current_motion
 from sdwrap.scene import build_scene, to_device
 
 

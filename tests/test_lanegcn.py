@@ -37,6 +37,7 @@ from sdwrap.models.lanegcn_graph import (
     nearest_pieces,
     relation_pairs,
 )
+from sdwrap.models.nnx_functional import parameter_count
 from sdwrap.scene import AgentType, Scenario, SceneConfig, build_scene, stack_scenes
 
 SCENE = SceneConfig(max_agents=8, max_lanes=32, crop_radius_m=80.0)
@@ -127,9 +128,9 @@ def chain_scene(scenario, config=SCENE):
 def test_paper_config_has_the_official_3701161_parameters():
     model = lg.lanegcn_model("paper", SceneConfig())
     params = jax.eval_shape(lambda: model.init(jax.random.key(0), None, None))
-    assert lg.count_params(params) == 3_701_161
+    assert parameter_count(params) == 3_701_161
     # The per-module counts of ../shared/specs/models.md section 1.12.
-    count = {k: lg.count_params(v) for k, v in params.items()}
+    count = {k: parameter_count(v) for k, v in params.items()}
     assert count["actor_net"] == 422_720
     mapnet = sum(count[k] for k in count if k.startswith(("map_input", "map_seg", "map_fuse")))
     assert mapnet == 1_084_672
@@ -139,7 +140,7 @@ def test_paper_config_has_the_official_3701161_parameters():
     assert count["pred_net"] == 329_577
     small = lg.lanegcn_model("small", SceneConfig())
     small_params = jax.eval_shape(lambda: small.init(jax.random.key(0), None, None))
-    assert lg.count_params(small_params) < 200_000
+    assert parameter_count(small_params) < 200_000
 
 
 def test_upsampling_is_pytorch_linear_with_align_corners_false():

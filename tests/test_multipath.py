@@ -19,13 +19,13 @@ from sdwrap.models.multipath import (
     InputWidths,
     Mixture,
     abstract_params,
-    count_params,
     covariance,
     featurize,
     mixture_nll,
     multipath_model,
     winner_takes_all_nll,
 )
+from sdwrap.models.nnx_functional import parameter_count
 from sdwrap.scene import AgentType, Scenario, SceneConfig, build_scene, to_device
 
 SCENE = SceneConfig(max_agents=8, max_lanes=32)
@@ -105,9 +105,11 @@ def test_paper_config_has_mpa_parameter_count():
     """MPA's final_RoP_Cov_Single without its unused MHA (models.md 2.9): 18,259,985 with the
     WOMD feature widths; our feature set (9 / 9 / 29 / 8 columns, 30 future steps) gives
     18,128,375."""
-    assert count_params(abstract_params("paper", InputWidths.womd())) == 18_259_985
-    assert count_params(abstract_params("paper")) == 18_128_375
-    assert count_params(abstract_params("small")) < count_params(abstract_params("paper")) / 10
+    assert parameter_count(abstract_params("paper", InputWidths.womd())) == 18_259_985
+    assert parameter_count(abstract_params("paper")) == 18_128_375
+    assert (
+        parameter_count(abstract_params("small")) < parameter_count(abstract_params("paper")) / 10
+    )
 
 
 def test_forward_and_backward_under_jit_and_vmap(scenes, tiny_model, train_step):

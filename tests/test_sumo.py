@@ -101,7 +101,7 @@ def test_a_second_call_reuses_the_cache(tiny, monkeypatch):
     def no_simulation(task):
         raise AssertionError("generate() simulated a network although the dataset is cached")
 
-    monkeypatch.setattr(sumo, "_generate_network", no_simulation)
+    monkeypatch.setattr(sumo, "generate_network", no_simulation)
     began = time.perf_counter()
     assert sumo.generate(TINY, cache_dir=root, workers=1, progress=False) == folder
     assert time.perf_counter() - began < 1.0

@@ -1,5 +1,7 @@
 """Bad input gets an error that names the field and index, before anything is jitted."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from roads import graph, lane_area, line, scenario
@@ -80,3 +82,78 @@ def test_world_coordinates_survive_the_float32_scene():
     scene = build_scene(far)
     world = sdwrap.scene.scene_to_world(scene, scene.agent_xy[0])
     np.testing.assert_allclose(world, far.tracks_xy[0, :20], atol=1e-4)
+
+
+@pytest.mark.parametrize("dt_s", [0.0, -0.1, float("nan"), float("inf")])
+def test_a_time_step_that_is_not_a_positive_number_is_named(dt_s):
+    bad = straight_scenario()
+    bad.dt_s = dt_s
+    with pytest.raises(sdwrap.InputError, match=r"dt_s is .*expected a positive finite number"):
+        bad.validate()
+
+
+def test_a_fractional_tv_index_is_named():
+    bad = straight_scenario()
+    bad.tv_index = 1.5
+    with pytest.raises(sdwrap.InputError, match=r"tv_index is 1.5: expected an integer"):
+        bad.validate()
+
+
+def test_an_unknown_agent_type_is_named_with_its_index():
+    bad = straight_scenario()
+    bad.agent_types = np.array([42])
+    with pytest.raises(sdwrap.InputError, match=r"agent_types\[0\] is 42: expected one of 0"):
+        sdwrap.validate(bad)
+    scene = build_scene(straight_scenario())
+    types = scene.agent_type.copy()
+    types[0] = 42
+    with pytest.raises(sdwrap.InputError, match=r"scene.agent_type\[0\] is 42"):
+        scene.replace(agent_type=types).validate()
+
+
+def test_a_heading_that_is_nan_where_valid_is_named():
+    bad = straight_scenario()
+    bad.tracks_heading = np.zeros(bad.tracks_valid.shape)
+    bad.tracks_heading[0, 4] = np.nan
+    with pytest.raises(sdwrap.InputError, match=r"tracks_heading\[0, 4\] is nan"):
+        bad.validate()
+
+
+def test_a_lane_link_that_is_not_a_lane_id_is_named():
+    bad = straight_scenario()
+    lane = next(iter(bad.lanes.values()))
+    bad.lanes = {lane.lane_id: dataclasses.replace(lane, successors=5)}
+    with pytest.raises(sdwrap.InputError, match=r"lane road successors is 5"):
+        bad.validate()
+
+
+@pytest.mark.parametrize("field", ["lane_successors", "lane_predecessors"])
+def test_a_lane_link_beyond_the_lanes_is_named_with_its_index(field):
+    scene = build_scene(straight_scenario())
+    links = getattr(scene, field).copy()
+    links[1, 0] = 999
+    with pytest.raises(sdwrap.InputError, match=rf"scene.{field}\[1, 0\] is 999: expected -1"):
+        scene.replace(**{field: links}).validate()
+
+
+@pytest.mark.parametrize("field", ["yaw", "origin_hi", "origin_lo"])
+def test_a_nan_frame_is_named(field):
+    scene = build_scene(straight_scenario())
+    value = np.array(getattr(scene, field), copy=True)
+    value.reshape(-1)[0] = np.nan
+    with pytest.raises(sdwrap.InputError, match=rf"scene.{field}\[0\] is nan"):
+        scene.replace(**{field: value}).validate()
+
+
+def test_checks_import_no_scene_type():
+    """`sdwrap.checks` stands alone, so `scene.py` can use it without an import circle."""
+    import ast
+    import inspect
+
+    import sdwrap.checks
+
+    tree = ast.parse(inspect.getsource(sdwrap.checks))
+    imported = {
+        node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module
+    }
+    assert not {m for m in imported if m.startswith("sdwrap")}

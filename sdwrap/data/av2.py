@@ -61,7 +61,7 @@ TRACK_COLUMNS = (
 )
 
 
-def _find_file(folder: Path, pattern: str, what: str) -> Path:
+def find_file(folder: Path, pattern: str, what: str) -> Path:
     matches = sorted(folder.glob(pattern))
     preferred = [p for p in matches if folder.name in p.name]
     if len(preferred) == 1:
@@ -221,8 +221,8 @@ def load_scenario(
         raise ValueError(f"num_history={num_history}: must be in 1..{AV2_NUM_OBSERVED}")
     if num_future < 0:
         raise ValueError(f"num_future={num_future}: must be >= 0")
-    parquet_path = _find_file(folder, "scenario_*.parquet", "scenario parquet")
-    map_path = _find_file(folder, "log_map_archive_*.json", "map archive JSON")
+    parquet_path = find_file(folder, "scenario_*.parquet", "scenario parquet")
+    map_path = find_file(folder, "log_map_archive_*.json", "map archive JSON")
     columns = _read_tracks(parquet_path)
     lanes, drivable = read_map(map_path)
 

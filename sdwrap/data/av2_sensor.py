@@ -44,7 +44,7 @@ import pyarrow.feather as feather
 import shapely
 
 from sdwrap.data import av2
-from sdwrap.data.av2 import _find_file
+from sdwrap.data.av2 import find_file
 from sdwrap.data.recordings import (
     DT_S,
     ReadResult,
@@ -284,7 +284,7 @@ def load_log(
     map_dir = folder / "map"
     if not map_dir.is_dir():
         raise ValueError(f"{folder}: no map folder with a log_map_archive_*.json")
-    map_path = _find_file(map_dir, "log_map_archive_*.json", "map archive JSON")
+    map_path = find_file(map_dir, "log_map_archive_*.json", "map archive JSON")
     lanes, drivable = read_map(map_path)
     recording = read_recording(folder)
     return cut_windows(

@@ -641,7 +641,7 @@ def _split_code(split: str) -> int:
     return SPLITS.index(split)
 
 
-def _network_rng(config: SumoConfig, split: str, index: int) -> np.random.Generator:
+def network_rng(config: SumoConfig, split: str, index: int) -> np.random.Generator:
     return np.random.default_rng([config.seed, _split_code(split), index])
 
 
@@ -652,7 +652,7 @@ def _write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
-def _generate_network(task: tuple[SumoConfig, str, int, str]) -> dict:
+def generate_network(task: tuple[SumoConfig, str, int, str]) -> dict:
     """Simulate network `index` of `split` and write its shard; returns its statistics.
 
     A shard that already exists (an interrupted run) is reused: it is deterministic.
@@ -663,7 +663,7 @@ def _generate_network(task: tuple[SumoConfig, str, int, str]) -> dict:
         with np.load(shard, allow_pickle=False) as data:
             return json.loads(str(data["stats_json"]))
     began = time.perf_counter()
-    rng = _network_rng(config, split, index)
+    rng = network_rng(config, split, index)
     weights = np.array(config.network_weights, np.float64)
     kind = config.network_kinds[int(rng.choice(len(weights), p=weights / weights.sum()))]
     stats = {"split": split, "index": index, "kind": kind, "skips": {}, "seconds": {}}
@@ -811,7 +811,7 @@ def _run_tasks(tasks: list, workers: int, progress: bool) -> Iterator[dict]:
     try:
         if workers <= 1:
             for task in tasks:
-                yield _generate_network(task)
+                yield generate_network(task)
                 if bar:
                     bar.update()
         else:
@@ -889,7 +889,7 @@ def _worker_main() -> None:
     """The loop of a worker process: one pickled task per stdin line, one JSON result each."""
     for line in sys.stdin:
         try:
-            stats = _generate_network(pickle.loads(base64.b64decode(line)))
+            stats = generate_network(pickle.loads(base64.b64decode(line)))
         except Exception:  # noqa: BLE001 - reported to the parent, which raises
             stats = {"worker_error": traceback.format_exc()}
         sys.stdout.write(_RESULT_PREFIX + json.dumps(stats) + "\n")

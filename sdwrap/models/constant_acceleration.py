@@ -1,4 +1,4 @@
-"""Constant-acceleration baselines: CA (Cartesian) and, through the Frenet frames, CA-SD.
+"""The constant-acceleration model behind CA and CA-SD (composed in `sdwrap.baselines`).
 
 Shape legend: A agents, Th history steps, Tf future steps, K = 6 modes, N centrelines.
 
@@ -32,7 +32,6 @@ import dataclasses
 import jax.numpy as jnp
 
 from sdwrap.scene import Prediction, Scene
-from sdwrap.wrapper import predict_along_centrelines
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,31 +108,8 @@ def constant_acceleration(
     )
 
 
-def constant_acceleration_sd(
-    scene: Scene,
-    centrelines_xy,
-    centrelines_point_mask,
-    centrelines_mask,
-    config: ConstantAccelerationConfig = ALONG_CENTRELINE,
-) -> Prediction:
-    """CA-SD: CA in the Frenet frame of every centreline, mapped back: (N * K) modes.
-
-    centrelines_xy (N, M, 2), centrelines_point_mask (N, M), centrelines_mask (N,) as produced
-    by `sdwrap.centrelines.find_centrelines`. Modes of padded centrelines are masked out; the
-    valid ones share the probability uniformly.
-    """
-    return predict_along_centrelines(
-        lambda s: constant_acceleration(s, config),
-        scene,
-        centrelines_xy,
-        centrelines_point_mask,
-        centrelines_mask,
-    )
-
-
 __all__ = [
     "ConstantAccelerationConfig",
     "constant_acceleration",
-    "constant_acceleration_sd",
     "current_motion",
 ]

@@ -19,9 +19,9 @@ from flax import nnx
 
 from sdwrap import frenet
 from sdwrap.centrelines import Centrelines, training_centreline
+from sdwrap.frenet import usable_centrelines
 from sdwrap.models.nnx_functional import functional
 from sdwrap.scene import Scene
-from sdwrap.wrapper import usable_centrelines
 
 
 @dataclasses.dataclass(frozen=True)

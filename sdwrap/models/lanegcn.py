@@ -33,12 +33,10 @@ keeps them pure functions that `jax.jit`, `jax.vmap` and `jax.grad` take as they
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx, struct
 
 from sdwrap.models.base import Model
@@ -50,6 +48,7 @@ from sdwrap.models.lanegcn_graph import (
     node_geometry,
     relation_names,
 )
+from sdwrap.models.nnx_functional import functional
 from sdwrap.scene import Prediction, Scene, SceneConfig
 
 NORM_EPS = 1e-5  # PyTorch's GroupNorm default (flax's is 1e-6)
@@ -680,10 +679,6 @@ def pooled_loss(terms: dict[str, jax.Array], cfg: LaneGCNConfig) -> jax.Array:
 # The `Model`.
 
 
-def count_params(params) -> int:
-    return int(sum(np.prod(np.shape(x)) for x in jax.tree_util.tree_leaves(params)))
-
-
 def lanegcn_model(
     config: str | LaneGCNConfig = "paper", scene_config: SceneConfig = SceneConfig()
 ) -> Model:
@@ -706,20 +701,13 @@ def lanegcn_model(
         scene_config, cfg.num_scales, cfg.extra_edges_per_node, cfg.cross_dist_m, cfg.max_lanes
     )
 
-    @functools.cache
-    def structure():
-        # Built on first use, so that making a Model is free; shapes only, no arrays.
-        return nnx.split(nnx.eval_shape(lambda: LaneGCN(cfg, rngs=nnx.Rngs(0))))
-
-    def bind(params) -> LaneGCN:
-        graphdef, abstract = structure()
-        state = jax.tree_util.tree_map(lambda x: x, abstract)  # a fresh copy to fill in
-        nnx.replace_by_pure_dict(state, params)
-        return nnx.merge(graphdef, state)
+    # Its structure is built on first use, so that making a Model is free.
+    bridge = functional(lambda rngs: LaneGCN(cfg, rngs=rngs))
+    bind = bridge.bind
 
     def init(rng, scene, graph):
         del scene, graph  # the parameter shapes depend on the config only
-        return nnx.to_pure_dict(nnx.state(LaneGCN(cfg, rngs=nnx.Rngs(params=rng)), nnx.Param))
+        return bridge.init(rng)
 
     def apply(params, scene, graph) -> Prediction:
         check_graph(graph, limits)
@@ -777,7 +765,6 @@ __all__ = [
     "Features",
     "LaneGCN",
     "LaneGCNConfig",
-    "count_params",
     "check_graph",
     "featurize",
     "get_config",

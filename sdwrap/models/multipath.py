@@ -75,6 +75,7 @@ from flax import nnx, struct
 
 from sdwrap.frenet import wrap_angle
 from sdwrap.models.base import Model, no_graph
+from sdwrap.models.nnx_functional import functional
 from sdwrap.scene import AgentType, Prediction, Scene, SceneConfig
 
 NUM_AGENT_TYPES = len(AgentType)
@@ -775,16 +776,11 @@ def init_params(key: jax.Array, shapes) -> dict:
     return jax.tree.unflatten(treedef, values)
 
 
-def count_params(params) -> int:
-    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
-
-
 def abstract_params(config: str | MultiPathConfig, widths: InputWidths | None = None):
     """Shapes of the parameter pytree, without allocating it (for counts and checkpoints)."""
     cfg = resolve_config(config)
     widths = InputWidths.ours(cfg) if widths is None else widths
-    module = nnx.eval_shape(lambda: MultiPathPP(cfg, widths, rngs=nnx.Rngs(0)))
-    return nnx.to_pure_dict(nnx.state(module, nnx.Param))
+    return functional(lambda rngs: MultiPathPP(cfg, widths, rngs=rngs)).shapes()
 
 
 def multipath_model(
@@ -799,9 +795,7 @@ def multipath_model(
     """
     cfg = resolve_config(config)
     widths = InputWidths.ours(cfg)
-    graphdef, abstract_state = nnx.split(
-        nnx.eval_shape(lambda: MultiPathPP(cfg, widths, rngs=nnx.Rngs(0))), nnx.Param
-    )
+    bridge = functional(lambda rngs: MultiPathPP(cfg, widths, rngs=rngs))
     out_mean = jnp.asarray(cfg.output_mean_m, jnp.float32)
     out_scale = cfg.output_scale_m
 
@@ -819,21 +813,15 @@ def multipath_model(
                 f"{scene_config.lane_points}"
             )
 
-    def module(params) -> MultiPathPP:
-        state = jax.tree.map(lambda x: x, abstract_state)
-        nnx.replace_by_pure_dict(state, params)
-        return nnx.merge(graphdef, state)
-
     def mixture(params, scene: Scene, rng=None) -> Mixture:
         check(scene)
-        return module(params)(featurize(scene, cfg, rng))
-
-    shapes = nnx.to_pure_dict(abstract_state)
+        return bridge.bind(params)(featurize(scene, cfg, rng))
 
     def init(rng, scene: Scene, graph=None):
         del graph
         check(scene)
-        return init_params(rng, shapes)
+        # PyTorch's initialisation from the shapes, not NNX's per-layer random calls.
+        return init_params(rng, bridge.shapes())
 
     def apply(params, scene: Scene, graph=None) -> Prediction:
         del graph
@@ -874,7 +862,6 @@ __all__ = [
     "MultiPathConfig",
     "MultiPathPP",
     "abstract_params",
-    "count_params",
     "covariance",
     "featurize",
     "init_params",

@@ -1,0 +1,102 @@
+"""The printed results of the benchmark and of a training run, as functions tests can call: the
+paper's tables from `sdwrap.benchmark.Results`, the files they are written to, and the short
+original / perturbed report that ends a training run. The entry points (`experiments/train.py`,
+`benchmarks/scene_attack.py`) only parse flags and call these.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import itertools
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+from sdwrap import benchmark
+from sdwrap.data.shards import ShardReader
+from sdwrap.training.data import epoch_batches
+
+MAIN_VARIANTS = ("gs", "up_all", benchmark.UNWRAPPED)
+ABLATION_VARIANTS = ("gs", "up_all", "privileged", "ls", "km", "up")
+TABLES = ("main", "ablation", "all")
+
+
+def first_batches(reader: ShardReader, count: int, batch_size: int, graph_fn=None):
+    """The first `count` records of `reader` in batches of `batch_size`, in shard order, the last
+    batch padded with masked copies (`benchmark.run` drops them)."""
+    size = max(1, min(batch_size, count))
+    kwargs = {} if graph_fn is None else {"graph_fn": graph_fn}
+    batches = epoch_batches(reader, size, shuffle=False, pad_remainder=True, **kwargs)
+    return itertools.islice(batches, -(-count // size))
+
+
+def select_variants(results: benchmark.Results, variants: Sequence[str]) -> benchmark.Results:
+    """`results` with each entry's variants restricted to `variants` (for a table's rows)."""
+    keep = {e: tuple(v for v in vs if v in variants) for e, vs in results.variants.items()}
+    return dataclasses.replace(results, variants=keep)
+
+
+def paper_tables(results: benchmark.Results, table: str, header: str) -> str:
+    """The markdown of the paper's tables: 'main' (Table I on original scenes, Table II on the
+    perturbed ones, worst case and mean over the powers), 'ablation' (the appendix's aggregation
+    variants on original scenes) or 'all', under a `header` line."""
+    if table not in TABLES:
+        raise ValueError(f"table {table!r}: expected one of {TABLES}")
+    parts = [header]
+    main = select_variants(results, MAIN_VARIANTS)
+    if table in ("main", "all"):
+        parts += [
+            "## Table I: original scenes",
+            benchmark.markdown(*benchmark.table_original(main)),
+        ]
+        for reduce, what in (
+            ("worst", "worst case per scene over the 18 powers"),
+            ("mean", "mean over the 18 powers"),
+        ):
+            table_ii = benchmark.table_attacks(main, reduce)
+            parts += [f"## Table II: perturbed scenes, {what}", benchmark.markdown(*table_ii)]
+    if table in ("ablation", "all"):
+        parts += [
+            "## Appendix table: aggregation variants on original scenes",
+            benchmark.markdown(*benchmark.table_original(results)),
+        ]
+    return "\n\n".join(parts)
+
+
+def write_results(results: benchmark.Results, tables: str, out: str | Path) -> Path:
+    """tables.md, results.json and results.csv (one record per entry, variant and setting)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tables.md").write_text(tables + "\n")
+    rows = benchmark.records_of(results)
+    (out / "results.json").write_text(json.dumps(rows, indent=2, default=float))
+    fields = sorted({k for r in rows for k in r}, key=lambda k: (k not in rows[0], k))
+    with (out / "results.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    return out
+
+
+def perturbed_report(
+    entries: Sequence[benchmark.Entry],
+    reader: ShardReader,
+    prior: benchmark.Prior | None,
+    count: int,
+    *,
+    progress: bool = True,
+) -> str:
+    """Original and scene-attack tables of `entries` (SD ones with GS) on the first `count`
+    scenes of `reader`: what a training run prints at its end."""
+    count = min(count, len(reader))
+    results = benchmark.run(
+        entries, first_batches(reader, count, 16), variants=("gs",), prior=prior,
+        progress=progress, total=count,
+    )  # fmt: skip
+    return "\n".join([
+        f"\n## {results.num_scenes} val scenes, original (K-hat = 6; SD models with GS)",
+        benchmark.markdown(*benchmark.table_original(results)),
+        "\n## Perturbed (worst case per scene over the 18 powers)",
+        benchmark.markdown(*benchmark.table_attacks(results)),
+    ])  # fmt: skip
