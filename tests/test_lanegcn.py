@@ -31,6 +31,7 @@ from sdwrap.models import lanegcn as lg
 from sdwrap.models.lanegcn_graph import (
     GraphLimits,
     crop_lanes,
+    extra_bucket,
     graph_counts,
     graph_limits,
     lanegcn_graph,
@@ -39,6 +40,7 @@ from sdwrap.models.lanegcn_graph import (
 )
 from sdwrap.models.nnx_functional import parameter_count
 from sdwrap.scene import AgentType, Scenario, SceneConfig, build_scene, stack_scenes
+from sdwrap.training.data import stack_graphs
 
 SCENE = SceneConfig(max_agents=8, max_lanes=32, crop_radius_m=80.0)
 TINY = lg.get_config("tiny")
@@ -263,12 +265,44 @@ def test_opposite_neighbour_lanes_are_not_linked():
 
 def test_graph_errors_name_the_field_to_change():
     scene = chain_scene(fork_scenario())
-    no_extra = dataclasses.replace(graph_limits(SCENE), extra_edges_per_node=0.0)
-    with pytest.raises(ValueError, match="extra_edges_per_node"):
-        lanegcn_graph(scene, no_extra)
     with pytest.raises(ValueError, match="SceneConfig.max_lanes=64"):
         lanegcn_graph(scene, graph_limits(dataclasses.replace(SCENE, max_lanes=64)))
-    assert isinstance(no_extra, GraphLimits)
+
+
+def test_a_scene_beyond_the_extra_edge_budget_gets_a_larger_bucket_not_an_error(model, scenes):
+    """A fork needs extra edges; with a budget of one slot the scene is still read, into the
+    smallest power-of-two bucket that holds them, and a batch mixing buckets is padded to the
+    largest without changing any prediction."""
+    scene = scenes[0]
+    roomy = lanegcn_graph(scene, graph_limits(SCENE))
+    needed = int(roomy.extra_mask.sum())
+    assert needed > 1
+    tight = dataclasses.replace(graph_limits(SCENE), extra_edges_per_node=1e-9)
+    assert isinstance(tight, GraphLimits) and tight.num_extra == 1
+    graph = lanegcn_graph(scene, tight)
+    slots = graph.extra_mask.shape[0]
+    assert slots == extra_bucket(needed, 1) and needed <= slots < 2 * needed
+    assert slots & (slots - 1) == 0  # a power of two times the budget of 1
+    for field in ("extra_receivers", "extra_senders", "extra_relations", "extra_mask"):
+        np.testing.assert_array_equal(
+            getattr(graph, field)[:needed], getattr(roomy, field)[:needed]
+        )
+    # A batch of the model's own graph and one padded to twice its slots: stacked to the larger.
+    big = model.graph_fn(scenes[1])
+    wider = jax.tree.map(lambda x: x, big)
+    wider = wider.replace(**{
+        f: np.concatenate([getattr(big, f), np.zeros_like(getattr(big, f))])
+        for f in ("extra_receivers", "extra_senders", "extra_relations", "extra_mask")
+    })  # fmt: skip
+    mixed = stack_graphs([model.graph_fn(scenes[0]), wider])
+    same = stack_graphs([model.graph_fn(s) for s in scenes])
+    assert mixed.extra_mask.shape[1] == 2 * same.extra_mask.shape[1]
+    params = model.init(jax.random.key(3), scenes[0], None)
+    apply = jax.vmap(model.apply, in_axes=(None, 0, 0))
+    a = apply(params, stack_scenes(scenes), same)
+    b = apply(params, stack_scenes(scenes), mixed)
+    np.testing.assert_allclose(a.trajectories, b.trajectories, atol=1e-5)
+    np.testing.assert_allclose(a.probabilities, b.probabilities, atol=1e-6)
 
 
 def test_nearest_pieces_are_kept_and_links_renumbered_to_the_kept_slots():

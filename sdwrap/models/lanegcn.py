@@ -605,11 +605,11 @@ def _relations(cfg: LaneGCNConfig) -> tuple[str, ...]:
 def check_graph(graph: LaneGraph, limits: GraphLimits) -> None:
     """Static shape check: the graph was built for this model's SceneConfig and config."""
     want = (limits.num_nodes, len(limits.names))
-    if graph.senders.shape[-2:] != want or graph.extra_mask.shape[-1] != limits.num_extra:
+    if graph.senders.shape[-2:] != want or graph.extra_mask.shape[-1] < limits.num_extra:
         raise ValueError(
             f"lane graph has senders {graph.senders.shape} and {graph.extra_mask.shape[-1]} extra "
-            f"slots, the model expects {want} and {limits.num_extra}: build it with this model's "
-            "graph_fn (same SceneConfig and LaneGCNConfig)"
+            f"slots, the model expects {want} and at least {limits.num_extra}: build it with "
+            "this model's graph_fn (same SceneConfig and LaneGCNConfig)"
         )
 
 

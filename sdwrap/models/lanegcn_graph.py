@@ -26,8 +26,10 @@ relation's first sender per receiver sits in a dense (N, R) table, which the mod
 one gather and no scatter, and the rest go to a short flat list of X = ceil(f * N) extra edges
 (f = `extra_edges_per_node`) that is segment-summed. The dense table has an exact bound; the
 extra list has none (forks multiply walks), so its size is measured: `graph_counts` reports what
-a scene needs (SUMO: at most 1.7 N with 128 or 256 pieces), and `lanegcn_graph` raises a
-ValueError naming the factor when a scene does not fit.
+a scene needs (SUMO: at most 1.7 N with 128 or 256 pieces). A scene that needs more than the
+budget X is never refused: its list gets the next bucket X * 2^j that fits (`extra_bucket`), and
+`sdwrap.training.data.stack_graphs` pads a batch to its largest bucket, so a step compiles once
+per bucket seen (the padding is masked: the outputs do not depend on the bucket).
 """
 
 from __future__ import annotations
@@ -318,11 +320,20 @@ def _cropped(scene: Scene, limits: GraphLimits):
     return crop_lanes(scene, index, keep), index, keep
 
 
-def lanegcn_graph(scene: Scene, limits: GraphLimits) -> LaneGraph:
-    """The padded `LaneGraph` of one scene with numpy leaves (fixed shapes from `limits`).
+def extra_bucket(needed: int, budget: int) -> int:
+    """The extra-edge slots of a scene needing `needed`: the budget, or the smallest
+    budget * 2^j that holds them (few distinct shapes, so few compilations)."""
+    slots = max(int(budget), 1)
+    while slots < needed:
+        slots *= 2
+    return slots
 
-    Raises ValueError naming `LaneGCNConfig.extra_edges_per_node` when the scene has more extra
-    edges than the budget, and naming the `SceneConfig` fields when its shapes do not match.
+
+def lanegcn_graph(scene: Scene, limits: GraphLimits) -> LaneGraph:
+    """The padded `LaneGraph` of one scene with numpy leaves (shapes from `limits`; the extra
+    edges in `extra_bucket` slots, `limits.num_extra` unless the scene needs more).
+
+    Raises ValueError naming the `SceneConfig` fields when the scene's shapes do not match.
     """
     scene, lane_index, lane_keep = _cropped(scene, limits)
     pairs = relation_pairs(scene, limits)
@@ -338,14 +349,7 @@ def lanegcn_graph(scene: Scene, limits: GraphLimits) -> LaneGraph:
         rest = ~first
         extra.append((u[rest], v[rest], np.full(int(rest.sum()), r, np.int32)))
     eu, ev, er = (np.concatenate(parts) for parts in zip(*extra, strict=True))
-    budget = limits.num_extra
-    if len(eu) > budget:
-        raise ValueError(
-            f"lane graph: the scene needs {len(eu)} extra edges (receivers with more than one "
-            f"sender in a relation, at forks and merges), more than the budget {budget} = "
-            f"ceil(LaneGCNConfig.extra_edges_per_node={limits.extra_edges_per_node} x "
-            f"{n} nodes); raise that factor"
-        )
+    budget = extra_bucket(len(eu), limits.num_extra)
 
     def pad(x):
         out = np.zeros(budget, x.dtype)
@@ -368,6 +372,7 @@ __all__ = [
     "GraphLimits",
     "LaneGraph",
     "crop_lanes",
+    "extra_bucket",
     "nearest_pieces",
     "graph_counts",
     "graph_limits",

@@ -162,11 +162,21 @@ def prepared_shards(
     return directory
 
 
+def _stack_padded(*leaves) -> np.ndarray:
+    shape = np.max([np.shape(x) for x in leaves], axis=0)
+    out = np.zeros((len(leaves), *shape), np.result_type(*leaves))
+    for i, x in enumerate(leaves):
+        out[(i, *(slice(0, d) for d in np.shape(x)))] = x
+    return out
+
+
 def stack_graphs(graphs: list) -> Any:
-    """One scene's graphs stacked into a batch (None for models without a graph)."""
+    """Scenes' graphs stacked into a batch (None for models without a graph). A leaf whose
+    shape differs between scenes (a larger bucket of LaneGCN's extra edges) is zero-padded to
+    the largest: graphs mark padding with zeros (False masks), so that changes no output."""
     if all(g is None for g in graphs):
         return None
-    return jax.tree.map(lambda *x: np.stack(x), *graphs)
+    return jax.tree.map(_stack_padded, *graphs)
 
 
 GRAPH_INPUTS = (
