@@ -459,3 +459,20 @@ def test_a_streamed_source_is_built_by_the_workers(tmp_path, monkeypatch):
     for got, want in zip(shards.ShardReader(tmp_path), inline, strict=True):
         assert got.scenario_id.split("-")[0] == want.scenario_id.split("-")[0]
         np.testing.assert_array_equal(got.example.scene.future_xy, want.example.scene.future_xy)
+
+
+def test_cached_records_are_the_ones_read_and_the_budget_holds(tiny_shards):
+    import pickle
+
+    reader = shards.ShardReader(tiny_shards["val"])
+    fresh = shards.ShardReader(tiny_shards["val"])
+    assert reader.cache_records(reader.record_bytes * 2) == 2  # room for two records
+    first = [reader[i] for i in range(len(reader))]
+    assert len(reader._cache) == 2
+    assert reader[0] is first[0] and reader[1] is first[1]  # served from memory
+    for i in range(len(reader)):
+        a, b = jax.tree.leaves(first[i].example), jax.tree.leaves(fresh[i].example)
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+        assert first[i].scenario_id == fresh[i].scenario_id
+    assert not pickle.loads(pickle.dumps(reader))._cache  # workers start empty
+    assert reader.cache_records(0) == 0

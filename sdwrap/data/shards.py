@@ -224,6 +224,29 @@ def _flat_spec(example: Example) -> dict[str, list]:
     return spec
 
 
+def _leaves(example: Example):
+    """(key, array) of every leaf, keyed as in `_flat_spec`."""
+    for group in ("scene", "centrelines"):
+        obj = getattr(example, group)
+        for f in dataclasses.fields(obj):
+            yield f"{group}.{f.name}", getattr(obj, f.name)
+    for name in ("category", "tv_future_on_road", "mask"):
+        yield name, getattr(example, name)
+
+
+def _spec_mismatch(example: Example, spec: Mapping[str, tuple]) -> str | None:
+    """The first key whose shape or dtype differs from `spec` ({key: (shape, np.dtype)}), or
+    None. Per record on every read: attribute comparisons only (no string formatting)."""
+    seen = 0
+    for key, value in _leaves(example):
+        want = spec.get(key)
+        value = np.asarray(value)
+        if want is None or value.shape != want[0] or value.dtype != want[1]:
+            return key
+        seen += 1
+    return None if seen == len(spec) else next(k for k in spec if k not in dict(_leaves(example)))
+
+
 def encode_record(record: Record) -> bytes:
     """Serialise a `Record` (magic, CRC-32, msgpack payload; see the module docstring)."""
     ex = record.example
@@ -994,9 +1017,23 @@ class ShardReader:
                 )
             if verify_checksums and _file_digest(path)[1] != shard["sha256"]:
                 raise self._damaged(f"{path}: corrupt shard (SHA-256 differs from the manifest)")
-        self._spec = {k: (tuple(v[0]), v[1]) for k, v in self.manifest["spec"].items()}
+        self._spec = {k: (tuple(v[0]), np.dtype(v[1])) for k, v in self.manifest["spec"].items()}
         self._readers: dict[int, Any] = {}
         self._lock = threading.Lock()
+        self._cache: dict[int, Record] = {}
+        self._cache_limit = 0
+
+    @property
+    def record_bytes(self) -> int:
+        """The bytes of one decoded record's arrays (the same for every record)."""
+        return sum(int(np.prod(shape)) * dtype.itemsize for shape, dtype in self._spec.values())
+
+    def cache_records(self, max_bytes: int) -> int:
+        """Keep up to `max_bytes` of decoded records in memory from now on (the first ones read),
+        so that later epochs skip reading, checking and decoding them: on a 2-core machine that
+        host work competes with the training step. Returns how many records fit."""
+        self._cache_limit = min(len(self), int(max_bytes) // max(self.record_bytes, 1))
+        return self._cache_limit
 
     def _damaged(self, message: str) -> ShardError:
         # Shards are only ever rebuilt whole (a cache of `prepared_shards` on its next use).
@@ -1033,7 +1070,7 @@ class ShardReader:
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_readers"], state["_lock"] = {}, None
+        state["_readers"], state["_lock"], state["_cache"] = {}, None, {}
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -1074,19 +1111,26 @@ class ShardReader:
             record = decode_record(data, where)
         except ShardError as error:
             raise self._damaged(str(error)) from error.__cause__
-        spec = _flat_spec(record.example)
-        for key, (shape, dtype) in self._spec.items():
-            if key not in spec or tuple(spec[key][0]) != shape or spec[key][1] != dtype:
-                raise self._damaged(f"{where}: {key} is {spec.get(key)}, the manifest says {shape}")
+        key = _spec_mismatch(record.example, self._spec)
+        if key is not None:
+            spec = _flat_spec(record.example)
+            shape = list(self._spec[key][0]) if key in self._spec else None
+            raise self._damaged(f"{where}: {key} is {spec.get(key)}, the manifest says {shape}")
         return record
 
     def __getitem__(self, index: int) -> Record:
         index = int(index)
         if not 0 <= index < len(self):
             raise IndexError(f"record {index} out of range for {len(self)} records")
+        cached = self._cache.get(index)
+        if cached is not None:
+            return cached
         shard = bisect.bisect_right(self._starts, index) - 1
         local = index - self._starts[shard]
-        return self._decode(self._read(shard, [local])[0], shard, local)
+        record = self._decode(self._read(shard, [local])[0], shard, local)
+        if len(self._cache) < self._cache_limit:
+            self._cache[index] = record
+        return record
 
     def __iter__(self) -> Iterator[Record]:
         chunk = 64

@@ -79,7 +79,10 @@ class TrainConfig:
     eval_every: also validate every this many steps into each epoch (0: at epoch ends only),
     for learning curves with more points than epochs;
     optimizer: "adam" (the papers') or "sgd"; calibration_scenes: training scenes (the first
-    ones, in file order) of the temperature fit of tasks with `fit`."""
+    ones, in file order) of the temperature fit of tasks with `fit`; record_cache_gb: decoded
+    training records kept in memory after their first read (`ShardReader.cache_records`), so
+    that later epochs skip the host-side decoding (0: none; the embedded SUMO train split takes
+    about 2.9 GB)."""
 
     epochs: int = 10
     batch_size: int = 32
@@ -97,6 +100,7 @@ class TrainConfig:
     eval_every: int = 0
     progress: bool = True
     calibration_scenes: int = 1024
+    record_cache_gb: float = 4.0
 
 
 def learning_rate_schedule(config: TrainConfig, steps_per_epoch: int) -> optax.Schedule:
@@ -147,6 +151,36 @@ def make_evaluator(task: Task):
         return jax.vmap(fn, in_axes=(None, 0, 0))(params, batch.example, batch.graph)
 
     return evaluate
+
+
+def make_train_step(task: Task, tx: optax.GradientTransformation):
+    """The jitted step of `train`: (state {'params', 'opt_state'}, ModelBatch, key) -> (new
+    state, {'loss', diagnostics}): forward, loss, backward and the Optax update in one call.
+    Padding examples (`example.mask` False) carry no weight."""
+
+    def batch_loss(params, batch: ModelBatch, key):
+        keys = jax.random.split(key, batch.example.mask.shape[0])
+        losses, aux = jax.vmap(task.loss, in_axes=(None, 0, 0, 0))(
+            params, batch.example, batch.graph, keys
+        )
+        weight = batch.example.mask.astype(jnp.float32)
+        count = jnp.maximum(jnp.sum(weight), 1.0)
+        mean = lambda x: jnp.sum(jnp.where(weight > 0, x, 0.0)) / count  # noqa: E731
+        if task.pool_loss is None:
+            return mean(losses), jax.tree.map(mean, aux)
+        kept = jax.tree.map(lambda x: jnp.where(weight > 0, x, 0.0), aux)
+        return task.pool_loss(kept), jax.tree.map(mean, aux)
+
+    @jax.jit
+    def train_step(state, batch, key):
+        (loss, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(
+            state["params"], batch, key
+        )
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        return {"params": params, "opt_state": opt_state}, {"loss": loss, **aux}
+
+    return train_step
 
 
 def _first_scenes(task: Task, reader: ShardReader, batch_size: int, max_scenes: int):
@@ -280,6 +314,7 @@ def _train(task, train_reader, val_reader, config, workdir: Path, resume, extra_
     total_steps = config.epochs * steps_per_epoch
     if config.max_steps:
         total_steps = min(total_steps, config.max_steps)
+    train_reader.cache_records(int(config.record_cache_gb * 2**30))
 
     mesh = _mesh()
     replicated = NamedSharding(mesh, P())
@@ -327,27 +362,7 @@ def _train(task, train_reader, val_reader, config, workdir: Path, resume, extra_
         (workdir / "run.json").write_text(json.dumps(run, indent=2, default=str))
     state = distributed.replicate(state, replicated)
 
-    def batch_loss(params, batch: ModelBatch, key):
-        keys = jax.random.split(key, batch.example.mask.shape[0])
-        losses, aux = jax.vmap(task.loss, in_axes=(None, 0, 0, 0))(
-            params, batch.example, batch.graph, keys
-        )
-        weight = batch.example.mask.astype(jnp.float32)
-        count = jnp.maximum(jnp.sum(weight), 1.0)
-        mean = lambda x: jnp.sum(jnp.where(weight > 0, x, 0.0)) / count  # noqa: E731
-        if task.pool_loss is None:
-            return mean(losses), jax.tree.map(mean, aux)
-        kept = jax.tree.map(lambda x: jnp.where(weight > 0, x, 0.0), aux)
-        return task.pool_loss(kept), jax.tree.map(mean, aux)
-
-    @jax.jit
-    def train_step(state, batch, key):
-        (loss, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(
-            state["params"], batch, key
-        )
-        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
-        params = optax.apply_updates(state["params"], updates)
-        return {"params": params, "opt_state": opt_state}, {"loss": loss, **aux}
+    train_step = make_train_step(task, tx)
 
     evaluator = make_evaluator(task)
     fitter = None if task.fit is None else make_fitter(task)
@@ -487,6 +502,7 @@ __all__ = [
     "fit_task_temperature",
     "load_calibration",
     "make_evaluator",
+    "make_train_step",
     "optimizer",
     "restore_params",
     "restore_run",

@@ -1,0 +1,287 @@
+"""Training and inference throughput of the learned models on this machine, and the loop's own.
+
+    python benchmarks/train_speed.py [--models=lanegcn,mpp] [--configs=small,paper]
+        [--batches=4,32] [--steps=10] [--loop_steps=120]
+
+For every model, config and batch size B, each measurement in a fresh process (so that its peak
+memory is its own), on the first B scenes of `--data`'s `--split` (the embedded SUMO val split by
+default), for named predictors (`lanegcn`, `mpp`; an SD one such as `mpp_sd`, the README's
+main job, also moves each scene into the frame of C* inside its step):
+  train     samples/s of the jitted train step the loop runs (`training.loop.make_train_step`:
+            forward, loss, backward, Adam update), the median of `--steps` timed steps after two
+            untimed ones; compile: the first call (trace and compile) in seconds;
+  infer     samples/s of jit(vmap(model.apply)), measured the same way (Cartesian names only:
+            wrapped inference is `benchmarks/wrapper_speed.py`'s);
+  peak RSS  the process's maximum resident memory (ru_maxrss) after the measurement;
+  loop      with `--loop_steps` (small configs, their training batch size): steps/s of
+            `training.train` itself on the same split (data order, host-side graphs, logging,
+            checkpoints; no validation), from its metrics.csv: over the first epoch from step 20
+            (every scene's host-side graph built) and over the later epochs (graphs cached), and
+            each as a share of the bare train step's rate: below 100% is time the loop spends
+            outside the step (input pipeline, host work, stalls).
+The scene sizes are printed: valid agents and agent slots, valid lane nodes (LaneGCN: graph
+nodes; MultiPath++: lane points) and their slots, as means over the batch.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from absl import app, flags
+
+from sdwrap import console, zoo
+from sdwrap.data.shards import ShardReader
+from sdwrap.training import loop
+from sdwrap.training.data import epoch_batches, prepared_shards
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list(
+    "models", ["lanegcn", "mpp", "mpp_sd"], "named predictors (sdwrap.zoo); infer: Cartesian only"
+)
+flags.DEFINE_list("configs", ["small", "paper"], "model configs")
+flags.DEFINE_list("batches", ["4", "32"], "batch sizes")
+flags.DEFINE_integer("steps", 10, "timed calls per measurement (median)")
+flags.DEFINE_integer("loop_steps", 160, "steps of the training loop per small config (0: none)")
+flags.DEFINE_integer("distinct", 8, "different batches the timed calls cycle through")
+flags.DEFINE_integer("rounds", 2, "measurements of each configuration, alternating (median)")
+flags.DEFINE_string("data", "sumo:", "SOURCE:PATH of the scenes")
+flags.DEFINE_string("split", "val", "split of --data")
+flags.DEFINE_string("one", "", "internal: MODE:FAMILY:CONFIG:BATCH, measured in this process")
+
+WARMUP = 2
+
+
+def _reader() -> ShardReader:
+    return ShardReader(prepared_shards(FLAGS.data, FLAGS.split, progress=False))
+
+
+def _batches(task, reader: ShardReader, size: int, count: int) -> list:
+    """`count` different ModelBatches of `size` scenes, the loop's first batches (epoch 0 of
+    seed 0), so that a step whose cost depends on the scenes is timed on the loop's data."""
+    if len(reader) < size * count:
+        raise ValueError(
+            f"{FLAGS.data} {FLAGS.split} has {len(reader)} scenes, fewer than {count} x {size}"
+        )
+    batches = epoch_batches(reader, size, seed=0, epoch=0, graph_fn=task.graph_fn)
+    return list(itertools.islice(batches, count))
+
+
+def _sizes(batch) -> dict[str, float]:
+    scene = batch.example.scene
+    out = {
+        "agents": float(np.asarray(scene.agent_mask).sum(-1).mean()),
+        "agent_slots": int(np.asarray(scene.agent_mask).shape[-1]),
+    }
+    graph = batch.graph
+    if graph is not None and hasattr(graph, "senders"):
+        node_mask = np.asarray(graph.mask).any(-1)
+        out["lane_nodes"] = float(node_mask.sum(-1).mean())
+        out["lane_slots"] = int(node_mask.shape[-1])
+        out["extra_edges"] = float(np.asarray(graph.extra_mask).sum(-1).mean())
+        out["extra_slots"] = int(np.asarray(graph.extra_mask).shape[-1])
+    else:
+        points = np.asarray(scene.lane_point_mask)
+        out["lane_nodes"] = float(points.reshape(points.shape[0], -1).sum(-1).mean())
+        out["lane_slots"] = int(points[0].size)
+    return out
+
+
+def _timed(fn, steps: int) -> tuple[float, list[float]]:
+    """(seconds of the first call, the timed seconds of `steps` calls after WARMUP more)."""
+    began = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - began
+    for _ in range(WARMUP - 1):
+        jax.block_until_ready(fn())
+    times = []
+    for _ in range(steps):
+        began = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - began)
+    return first, times
+
+
+def measure_one(mode: str, name: str, config: str, size: int, steps: int) -> dict:
+    """One measurement in this process (see the module docstring)."""
+    reader = _reader()
+    task = zoo.task(name, config)
+    family, _, _ = zoo.parse_model_name(name)
+    batches = _batches(task, reader, size, FLAGS.distinct)
+    batch = batches[0]
+    row = {"mode": mode, "model": name, "config": config, "batch": size, **_sizes(batch)}
+    turn = itertools.count()
+    if mode == "train":
+        tx = loop.optimizer(zoo.train_config(family, config), 1000)
+        params = task.init(jax.random.key(0), jax.tree.map(lambda x: x[0], batch.example),
+                           jax.tree.map(lambda x: x[0], batch.graph))  # fmt: skip
+        state = {"params": params, "opt_state": tx.init(params)}
+        step = loop.make_train_step(task, tx)
+        key = jax.random.key(1)
+        # The step's own output feeds the next call, as in the loop.
+        holder = {"state": state}
+
+        def call():
+            holder["state"], stats = step(holder["state"], batches[next(turn) % len(batches)], key)
+            return stats["loss"]
+
+    elif mode == "infer":
+        net = zoo.model(family, config)
+        params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[0], batch.example.scene),
+                          jax.tree.map(lambda x: x[0], batch.graph))  # fmt: skip
+        apply = jax.jit(jax.vmap(net.apply, in_axes=(None, 0, 0)))
+
+        def call():
+            b = batches[next(turn) % len(batches)]
+            return apply(params, b.example.scene, b.graph).trajectories
+
+    else:
+        raise ValueError(f"mode {mode!r}: expected train or infer")
+    first, times = _timed(call, steps)
+    median = statistics.median(times)
+    row.update(
+        compile_s=first - median,
+        samples_per_s=size / median,
+        step_s_min=min(times),
+        step_s_max=max(times),
+        peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+    )
+    return row
+
+
+def loop_rate(name: str, steps: int) -> dict:
+    """steps/s of `training.train` between step 20 and `steps`, from its metrics.csv."""
+    reader = _reader()
+    config = zoo.train_config(name, "small", max_steps=steps, progress=False,
+                              checkpoint_every=10**9, calibration_scenes=32)  # fmt: skip
+    with tempfile.TemporaryDirectory() as workdir:
+        loop.train(zoo.task(name, "small"), reader, None, config, workdir)
+        rates = {}
+        with open(Path(workdir) / "metrics.csv") as f:
+            for r in csv.DictReader(f):
+                if r["split"] == "train" and r["metric"] == "samples_per_s":
+                    rates[int(r["step"])] = float(r["value"])
+    b = config.batch_size
+    per_epoch = len(reader) // b
+
+    def rate(first: int, last: int) -> float:
+        # The logged rate is cumulative since the loop began: t(step) = step * B / rate(step).
+        seconds = last * b / rates[last] - first * b / rates[first]
+        return (last - first) / seconds
+
+    last = max(rates)
+    out = {"model": name, "batch": b, "steps_per_epoch": per_epoch}
+    # The first epoch builds every scene's host-side graph; later ones read GraphCache.
+    out["loop_steps_per_s"] = rate(20, min(last, per_epoch // 10 * 10))
+    later = [s for s in rates if s >= per_epoch + 10]
+    if len(later) >= 2:
+        out["later_epochs_steps_per_s"] = rate(min(later), max(later))
+    return out
+
+
+def _subprocess(args: list[str]) -> dict:
+    command = [sys.executable, __file__, *args]
+    out = subprocess.run(command, capture_output=True, text=True, env=os.environ.copy())
+    if out.returncode:
+        raise RuntimeError(f"{' '.join(args)} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _load() -> str:
+    one, five, _ = os.getloadavg()
+    return f"load average {one:.2f} (1 min), {five:.2f} (5 min) on {os.cpu_count()} CPUs"
+
+
+def main(argv):
+    del argv
+    if FLAGS.one:
+        mode, name, config, size = FLAGS.one.split(":")
+        if mode == "loop":
+            print(json.dumps(loop_rate(name, int(size))))
+        else:
+            print(json.dumps(measure_one(mode, name, config, int(size), FLAGS.steps)))
+        return
+    _reader()  # prepare the shards once, before the timed processes
+    print(f"# Training and inference throughput: {jax.default_backend()}, {_load()}")
+    common = [
+        f"--data={FLAGS.data}", f"--split={FLAGS.split}", f"--steps={FLAGS.steps}",
+        f"--distinct={FLAGS.distinct}",
+    ]  # fmt: skip
+    jobs = [
+        f"{mode}:{name}:{config}:{size}"
+        for name in FLAGS.models
+        for config in FLAGS.configs
+        for size in FLAGS.batches
+        for mode in (("train", "infer") if name in zoo.FAMILIES else ("train",))
+    ]
+    if FLAGS.loop_steps and "small" in FLAGS.configs:
+        jobs += [f"loop:{name}:small:{FLAGS.loop_steps}" for name in FLAGS.models]
+        # The bare step at each loop's own batch size, for the loop / bare ratio.
+        sizes = {n: zoo.train_config(n, "small").batch_size for n in FLAGS.models}
+        jobs += [
+            f"train:{n}:small:{b}" for n, b in sizes.items() if f"train:{n}:small:{b}" not in jobs
+        ]
+    # Rounds alternate over the configurations, so that a slow spell of the machine does not
+    # fall on one configuration only; each cell is the median over the rounds.
+    results: dict[str, list[dict]] = {job: [] for job in jobs}
+    for round_ in range(FLAGS.rounds):
+        for job in jobs:
+            row = _subprocess([f"--one={job}", *common])
+            results[job].append(row)
+            rate = row.get("samples_per_s", row.get("loop_steps_per_s"))
+            print(f"round {round_ + 1}: {job}: {rate:.3f}", flush=True)
+
+    def cell(job: str, key: str) -> tuple[float, float, float]:
+        values = [r[key] for r in results[job]]
+        return statistics.median(values), min(values), max(values)
+
+    print(
+        f"\n| mode | model | config | batch | samples/s (median of {FLAGS.rounds}, min-max) | "
+        "compile [s] | peak RSS [GB] | agents / slots | lane nodes / slots |\n"
+        "|---|---|---|---|---|---|---|---|---|"
+    )
+    for job in jobs:
+        if job.startswith("loop:"):
+            continue
+        r = results[job][0]
+        rate, low, high = cell(job, "samples_per_s")
+        print(
+            f"| {r['mode']} | {r['model']} | {r['config']} | {r['batch']} | {rate:.2f} "
+            f"({low:.2f}-{high:.2f}) | {cell(job, 'compile_s')[0]:.1f} | "
+            f"{max(x['peak_rss_gb'] for x in results[job]):.2f} | {r['agents']:.1f} / "
+            f"{r['agent_slots']} | {r['lane_nodes']:.0f} / {r['lane_slots']} |"
+        )
+    if FLAGS.loop_steps and "small" in FLAGS.configs:
+        print(
+            "\n| loop | batch | bare step steps/s | loop, first epoch | loop / bare | "
+            "loop, later epochs | loop / bare |\n|---|---|---|---|---|---|---|"
+        )
+        for name in FLAGS.models:
+            loop_job = f"loop:{name}:small:{FLAGS.loop_steps}"
+            b = results[loop_job][0]["batch"]
+            bare_rate = cell(f"train:{name}:small:{b}", "samples_per_s")[0] / b
+            cells = []
+            for key in ("loop_steps_per_s", "later_epochs_steps_per_s"):
+                if key not in results[loop_job][0]:
+                    cells += ["-", "-"]
+                    continue
+                value = cell(loop_job, key)[0]
+                cells += [f"{value:.3f}", f"{100 * value / bare_rate:.0f}%"]
+            print(f"| {name} small | {b} | {bare_rate:.3f} | " + " | ".join(cells) + " |")
+    print(f"\n{_load()} at the end")
+
+
+if __name__ == "__main__":
+    console.quiet_libraries()
+    app.run(main)
