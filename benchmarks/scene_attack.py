@@ -30,7 +30,7 @@ from pathlib import Path
 import jax
 from absl import app, flags
 
-from sdwrap import benchmark, console, report, zoo
+from sdwrap import attack, benchmark, console, report, zoo
 from sdwrap.data.shards import ShardReader
 from sdwrap.training.data import prepared_shards
 
@@ -58,6 +58,11 @@ flags.DEFINE_bool(
 flags.DEFINE_bool(
     "quick", False, "4 scenes, no training (untrained rows skipped): a smoke test of the pipeline"
 )
+flags.DEFINE_enum(
+    "attack_convention", attack.DEFAULT_CONVENTION, list(attack.CONVENTIONS),
+    "pseudo ground truth of the attacks: scene_attack reproduces scene-attack's code (the "
+    "paper's Table II); exact uses the exact f' and re-times every future step",
+)  # fmt: skip
 flags.DEFINE_string("output_dir", "results/scene_attack", "tables, CSV, JSON and figures")
 flags.DEFINE_bool("figures", True, "draw the figures")
 flags.DEFINE_bool("progress", True, "progress bars")
@@ -78,9 +83,13 @@ def _rows(names: list[str], wants_sd: bool) -> list[str]:
         print(f"skipping untrained rows {', '.join(missing)} (train them or drop --quick)")
         return [n for n in names if n not in missing]
     if FLAGS.train_missing and not FLAGS.quick:
+        plan = missing
         if wants_sd and not zoo.trained("lane_scorer", FLAGS.runs):
-            _train("lane_scorer")  # the SD predictors validate with its prior
-        for name in missing:
+            plan = ["lane_scorer", *missing]  # the SD predictors validate with its prior
+        for name in plan:  # said before any of it starts: each run takes a while on a CPU
+            cfg = zoo.train_config(name)
+            print(f"plan: train {name} first ({cfg.epochs} epochs, batch {cfg.batch_size})")
+        for name in plan:
             _train(name)
     return names
 
@@ -98,8 +107,12 @@ def main(argv):
     max_scenes = 4 if FLAGS.quick else FLAGS.max_scenes
     scenes = min(len(reader), max_scenes) if max_scenes else len(reader)
     batch_size = min(FLAGS.batch_size, scenes)
-    wants_sd = any(n.endswith("_sd") for n in FLAGS.models)  # ca_sd included
-    names = _rows(FLAGS.models, wants_sd)
+    # Only a learned SD row makes the lane scorer worth training; CA-SD, parameter free, uses
+    # its prior when one is trained and a uniform one otherwise (the tables say which).
+    wants_sd = any(n.endswith("_sd") for n in FLAGS.models)
+    names = _rows(
+        FLAGS.models, any(n.endswith("_sd") and n in zoo.PREDICTORS for n in FLAGS.models)
+    )
     entries = [zoo.entry(name, reader, FLAGS.runs) for name in names]
     prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None
     variants = report.ABLATION_VARIANTS if FLAGS.table != "main" else report.MAIN_VARIANTS[:2]
@@ -107,13 +120,15 @@ def main(argv):
     results = benchmark.run(
         entries, report.first_batches(reader, scenes, batch_size), variants=variants,
         prior=prior, workers=FLAGS.workers, progress=FLAGS.progress, total=scenes,
+        convention=FLAGS.attack_convention,
     )  # fmt: skip
     seconds = time.perf_counter() - began
     where = f"{source} {FLAGS.split}" if source == "sumo" else FLAGS.data
     header = (
         f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s "
         f"({jax.device_count()} {jax.default_backend()} device(s)); lane prior: "
-        f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}. "
+        f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}; attacks: "
+        f"{results.convention} convention. "
         f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
     )
     tables = report.paper_tables(results, FLAGS.table, header)

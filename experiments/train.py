@@ -22,7 +22,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from sdwrap import console, report, zoo
+from sdwrap import attack, console, report, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
@@ -80,6 +80,10 @@ flags.DEFINE_integer(
     "after training a predictor, evaluate it on this many val scenes, "
     "original and perturbed, beside its Cartesian counterpart or CA (0: skip)",
 )
+flags.DEFINE_enum(
+    "attack_convention", attack.DEFAULT_CONVENTION, list(attack.CONVENTIONS),
+    "pseudo ground truth of the report's attacks (see benchmarks/scene_attack.py)",
+)  # fmt: skip
 
 
 def load(data: str):
@@ -124,7 +128,8 @@ def perturbed_report(name: str, workdir, reader: ShardReader, prior) -> None:
     entries = [zoo.entry(name, reader, config=FLAGS.config, workdir=workdir)]
     entries += [zoo.entry(r, reader, config=FLAGS.config) for r in rivals]
     print(report.perturbed_report(entries, reader, prior, FLAGS.report_scenes,
-                                  progress=FLAGS.progress))  # fmt: skip
+                                  progress=FLAGS.progress,
+                                  convention=FLAGS.attack_convention))  # fmt: skip
 
 
 def main(argv):

@@ -56,6 +56,9 @@ __all__ = [
     "AttackConfig",
     "AttackInfo",
     "attack_index",
+    "CONVENTIONS",
+    "DEFAULT_CONVENTION",
+    "convention_config",
     "lateral_profile",
     "perturb_all_powers",
     "perturb_scene",
@@ -120,6 +123,24 @@ class AttackConfig:
         b, L = self.border_m, self.turn_length_m
         ends = (L, 2 * L + self.double_turn_gap_m, self.ripple_wavelength_m)
         return b, b + max(ends)
+
+
+# The two ways of timing the pseudo ground truth and of computing R_min (`AttackConfig`):
+# "scene_attack" reproduces scene-attack's released code (its f' of a turn past the bend in
+# R_min, the first future step kept where the shear put it), so that perturbed-scene numbers
+# compare with the paper's Table II; "exact" uses the exact f' and re-times every step.
+CONVENTIONS = {
+    "scene_attack": AttackConfig(code_derivative_bug=True, retime_first_step=False),
+    "exact": AttackConfig(),
+}
+DEFAULT_CONVENTION = "scene_attack"
+
+
+def convention_config(name: str) -> AttackConfig:
+    """The `AttackConfig` of a named convention (`CONVENTIONS`)."""
+    if name not in CONVENTIONS:
+        raise ValueError(f"attack convention {name!r}: expected one of {', '.join(CONVENTIONS)}")
+    return CONVENTIONS[name]
 
 
 @struct.dataclass

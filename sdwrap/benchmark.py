@@ -43,6 +43,8 @@ ORIGINAL = "original"
 UNWRAPPED = "-"
 # Metrics whose worst case is their maximum over powers; the others are averaged.
 WORST_IS_MAX = ("min_ade", "ade_at_min_fde", "min_fde", "mr1", "orp", "sor", "hor")
+# How a summary reduces an attack's G powers per scene (`Results.summary`).
+REDUCTIONS = ("worst", "worst_by_orp", "mean")
 # Metrics of the most probable mode alone: undefined for an entry whose modes are not ranked.
 TOP1_METRICS = ("mr1_pct", "sor_pct", "hor_pct")
 
@@ -96,16 +98,20 @@ def make_original_step(entry: Entry, variants, prior: Prior | None):
     return jax.jit(jax.vmap(one))
 
 
-def make_attack_step(entry: Entry, variants, prior: Prior | None):
+def make_attack_step(
+    entry: Entry, variants, prior: Prior | None, config: attack.AttackConfig | None = None
+):
     """Jitted (perturbed scenes (S), their lines (S), graphs (S), attack index (), powers (S),
     original drivable edges (S, E, 2, 2) and masks) -> {variant: {metric: (S,)}}; off-road
     metrics are those of the predictions mapped back by the inverse shear, on the original map.
     The attack is an argument, not a constant, so one compilation serves all three."""
 
+    config = config or attack.convention_config(attack.DEFAULT_CONVENTION)
+
     def one(scene, lines, graph, kind, power, edges, edge_mask):
         preds = predictions(entry, variants, prior, scene, lines, graph)
         return {
-            v: attack.perturbed_metrics(p, scene, kind, power, edges, edge_mask)
+            v: attack.perturbed_metrics(p, scene, kind, power, edges, edge_mask, config=config)
             for v, p in preds.items()
         }
 
@@ -153,13 +159,26 @@ class Results:
     num_scenes: int
     lane_prior: bool
     unranked: frozenset[str] = frozenset()
+    convention: str = attack.DEFAULT_CONVENTION
 
     def summary(self, entry: str, variant: str, setting: str, reduce: str = "worst"):
         """Table numbers (`metrics.summarise` units) of one cell; `reduce` over the powers of an
-        attack: 'worst' (per metric, the max over powers for errors and off-road rates, the
-        mean for MIED) or 'mean'. The top-1 metrics of an unranked entry are None."""
+        attack (`REDUCTIONS`): 'worst' (per metric, the max over powers for errors and off-road
+        rates, the mean for MIED; one scene's row may so mix powers), 'worst_by_orp' (every
+        metric at the power with the highest ORP of each scene, the first such on ties) or
+        'mean'. The top-1 metrics of an unranked entry are None."""
+        if reduce not in REDUCTIONS:
+            raise ValueError(f"reduce {reduce!r}: expected one of {REDUCTIONS}")
         values = self.values[(entry, variant, setting)]
-        if setting != ORIGINAL:
+        if setting != ORIGINAL and reduce == "worst_by_orp":
+            orp = values["orp"]
+            has = np.any(np.isfinite(orp), -1)
+            at = np.argmax(np.where(np.isfinite(orp), orp, -np.inf), -1)
+            values = {
+                k: np.where(has, np.take_along_axis(v, at[:, None], -1)[:, 0], np.nan)
+                for k, v in values.items()
+            }
+        elif setting != ORIGINAL:
             values = {
                 k: (
                     np.nanmax(v, -1)
@@ -184,15 +203,22 @@ def run(
     workers: int = 2,
     progress: bool = True,
     total: int | None = None,
+    convention: str = attack.DEFAULT_CONVENTION,
 ) -> Results:
     """Evaluate `entries` on batches of records (`sdwrap.training.data.ModelBatch`es of
-    preprocessed scenes; padding copies, `example.mask` False, are dropped)."""
+    preprocessed scenes; padding copies, `example.mask` False, are dropped), the attacks with
+    the pseudo ground truth of `convention` (`attack.CONVENTIONS`)."""
+    config = attack.convention_config(convention)
     kinds = {a: np.int32(attack.attack_index(a)) for a in attacks}
     steps = {
-        e.name: (make_original_step(e, variants, prior), make_attack_step(e, variants, prior))
+        e.name: (
+            make_original_step(e, variants, prior), make_attack_step(e, variants, prior, config)
+        )
         for e in entries
-    }
-    perturb = jax.jit(jax.vmap(lambda s, k: attack.perturb_all_powers(s, k)[0], (0, None)))
+    }  # fmt: skip
+    perturb = jax.jit(
+        jax.vmap(lambda s, k: attack.perturb_all_powers(s, k, config=config)[0], (0, None))
+    )
     powers = np.asarray(attack.SIGNED_POWERS, np.float32)
     g = len(powers)
     search = CentrelineSearch(workers)
@@ -239,7 +265,7 @@ def run(
     }
     used = {e.name: (UNWRAPPED,) if not e.wrapped else tuple(variants) for e in entries}
     unranked = frozenset(e.name for e in entries if not e.ranked)
-    return Results(values, used, count, prior is not None, unranked)
+    return Results(values, used, count, prior is not None, unranked, convention)
 
 
 def _flatten_powers(x) -> np.ndarray:
@@ -335,8 +361,11 @@ def records_of(results: Results) -> list[dict[str, Any]]:
     """Every cell's summary as flat rows (for CSV / JSON)."""
     out = []
     for entry, v, setting in sorted(results.values):
-        reduces = ("original",) if setting == ORIGINAL else ("worst", "mean")
+        reduces = ("original",) if setting == ORIGINAL else REDUCTIONS
         for reduce in reduces:
             s = results.summary(entry, v, setting, "worst" if reduce == "original" else reduce)
-            out.append({"model": entry, "variant": v, "setting": setting, "reduce": reduce, **s})
+            out.append({
+                "model": entry, "variant": v, "setting": setting, "reduce": reduce,
+                "attack_convention": results.convention, **s,
+            })  # fmt: skip
     return out

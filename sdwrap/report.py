@@ -13,13 +13,18 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from sdwrap import benchmark
+from sdwrap import attack, benchmark
 from sdwrap.data.shards import ShardReader
 from sdwrap.training.data import epoch_batches
 
 MAIN_VARIANTS = ("gs", "up_all", benchmark.UNWRAPPED)
 ABLATION_VARIANTS = ("gs", "up_all", "privileged", "ls", "km", "up")
 TABLES = ("main", "ablation", "all")
+REDUCTION_TITLES = {
+    "worst": "worst case per scene over the 18 powers, per metric",
+    "worst_by_orp": "worst case by ORP (every metric at each scene's highest-ORP power)",
+    "mean": "mean over the 18 powers",
+}
 
 
 def first_batches(reader: ShardReader, count: int, batch_size: int, graph_fn=None):
@@ -50,10 +55,7 @@ def paper_tables(results: benchmark.Results, table: str, header: str) -> str:
             "## Table I: original scenes",
             benchmark.markdown(*benchmark.table_original(main)),
         ]
-        for reduce, what in (
-            ("worst", "worst case per scene over the 18 powers"),
-            ("mean", "mean over the 18 powers"),
-        ):
+        for reduce, what in REDUCTION_TITLES.items():
             table_ii = benchmark.table_attacks(main, reduce)
             parts += [f"## Table II: perturbed scenes, {what}", benchmark.markdown(*table_ii)]
     if table in ("ablation", "all"):
@@ -86,17 +88,22 @@ def perturbed_report(
     count: int,
     *,
     progress: bool = True,
+    convention: str = attack.DEFAULT_CONVENTION,
 ) -> str:
     """Original and scene-attack tables of `entries` (SD ones with GS) on the first `count`
     scenes of `reader`: what a training run prints at its end."""
     count = min(count, len(reader))
     results = benchmark.run(
         entries, first_batches(reader, count, 16), variants=("gs",), prior=prior,
-        progress=progress, total=count,
+        progress=progress, total=count, convention=convention,
     )  # fmt: skip
-    return "\n".join([
+    parts = [
         f"\n## {results.num_scenes} val scenes, original (K-hat = 6; SD models with GS)",
         benchmark.markdown(*benchmark.table_original(results)),
-        "\n## Perturbed (worst case per scene over the 18 powers)",
-        benchmark.markdown(*benchmark.table_attacks(results)),
-    ])  # fmt: skip
+    ]
+    for reduce in ("worst", "mean"):
+        parts += [
+            f"\n## Perturbed ({convention} convention), {REDUCTION_TITLES[reduce]}",
+            benchmark.markdown(*benchmark.table_attacks(results, reduce)),
+        ]
+    return "\n".join(parts)

@@ -22,7 +22,7 @@ import pytest
 import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from roads import AV2_SAMPLE, graph, line
+from roads import AV2_SAMPLE, graph, line, scenario
 
 from sdwrap import attack as at
 from sdwrap.centrelines import find_centrelines
@@ -412,3 +412,47 @@ def test_perturbed_av2_sample_keeps_its_pseudo_ground_truth_on_the_perturbed_dri
     scene = build_scene(load_scenario(AV2_SAMPLE))
     for attack in at.ATTACKS:
         check_pseudo_gt_on_perturbed_area(scene, attack)
+
+
+def _sheared_x_axis(kind, power):
+    """(x, f(x), arc length from the TV) along the sheared x axis, float64 on a dense grid."""
+    x = np.linspace(0.0, 80.0, 160_001)
+    f = np.asarray(at.lateral_profile(jnp.asarray(x, jnp.float32), kind, power)[0], np.float64)
+    return x, f, np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(f)))])
+
+
+def _at_arc(axis, arc_m):
+    x, f, arc = axis
+    return np.array([np.interp(arc_m, arc, x), np.interp(arc_m, arc, f)])
+
+
+@pytest.mark.parametrize("convention", sorted(at.CONVENTIONS))
+def test_an_oracle_on_the_sheared_lane_misses_the_pseudo_ground_truth_by_its_extra_arc(convention):
+    """The oracle: a noise-free TV at v0 = 10 m/s on a straight road drives the sheared lane at
+    the slowed arc speed s v0. The pseudo ground truth is the sheared original future re-timed
+    by s, so it keeps the original's x-progress and runs ahead along a bend by s times the extra
+    arc length sqrt(1 + f'^2) adds. Its endpoint must sit at that analytic point (this fails if
+    the re-timing changes), and the oracle misses it by more than 2 m on a share of the
+    smooth-turn powers: perturbed minADE and MR1 cannot reach 0 even for a perfect lane
+    follower (README, "What perturbed minADE and MR1 can say")."""
+    config = at.CONVENTIONS[convention]
+    lanes = graph(road=(line((-60, 0), (150, 0)), ()))
+    scene = build_scene(scenario(lanes), SceneConfig(max_agents=4, max_lanes=64))
+    v0, steps = 10.0, scene.future_xy.shape[1]
+    misses = []
+    for power in at.SIGNED_POWERS:
+        bent, info = at.perturb_scene(scene, "smooth_turn", power, config=config)
+        s = float(info.scale)
+        keep = 0.0 if config.retime_first_step else v0 * 0.1  # the first step as it was
+        axis = _sheared_x_axis("smooth_turn", power)
+        x_end = v0 * 0.1 * steps  # the original endpoint: x-progress, kept by the shear
+        arc_end = np.interp(x_end, axis[0], axis[2])
+        expected = _at_arc(axis, keep + s * (arc_end - keep))
+        pseudo = np.asarray(bent.future_xy[0, -1], np.float64)
+        np.testing.assert_allclose(pseudo, expected, atol=0.05, err_msg=f"power {power}")
+        oracle = _at_arc(axis, keep + s * (x_end - keep))
+        misses.append(np.linalg.norm(pseudo - oracle))
+    misses, powers = np.asarray(misses), np.abs(at.SIGNED_POWERS)
+    # The README's figures: more than 2 m for |P| >= 6 (8 of 18 powers), about 5 m at |P| = 9.
+    np.testing.assert_array_equal(misses > 2.0, powers >= 6, err_msg=str(misses.round(2)))
+    assert 4.8 < misses.max() < 5.2 and misses.min() < 0.2

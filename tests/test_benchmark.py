@@ -42,7 +42,9 @@ def test_per_power_results_match_a_direct_computation(smooth_turn_results):
     results, batch = smooth_turn_results
     scene = jax.tree.map(lambda x: np.asarray(x)[0], batch.example.scene)
     g = attack.SIGNED_POWERS.index(5)
-    perturbed, _ = attack.perturb_scene(scene, "smooth_turn", 5)
+    convention = attack.CONVENTIONS[results.convention]
+    assert results.convention == "scene_attack"  # the default: scene-attack's own code
+    perturbed, _ = attack.perturb_scene(scene, "smooth_turn", 5, config=convention)
     pred = constant_acceleration(perturbed)
     back = attack.unshear(pred.trajectories, "smooth_turn", 5)
     orp = metrics.off_road_probability(
@@ -153,3 +155,20 @@ def test_the_paper_tables_and_files_come_from_the_library(smooth_turn_results, t
     }
     assert (out / "tables.md").read_text().strip() == main
     assert (out / "results.csv").read_text().count("\n") == len(records) + 1
+
+
+def test_worst_by_orp_takes_every_metric_at_the_highest_orp_power(smooth_turn_results):
+    results, _ = smooth_turn_results
+    cell = results.values[("CA", benchmark.UNWRAPPED, "smooth_turn")]
+    at = np.argmax(cell["orp"], -1)
+    rows = np.arange(len(at))
+    by_orp = results.summary("CA", benchmark.UNWRAPPED, "smooth_turn", "worst_by_orp")
+    worst = results.summary("CA", benchmark.UNWRAPPED, "smooth_turn", "worst")
+    assert by_orp["orp_pct"] == pytest.approx(worst["orp_pct"])  # the same maximum
+    assert by_orp["min_ade_m"] == pytest.approx(np.mean(cell["min_ade"][rows, at]))
+    assert by_orp["min_ade_m"] <= worst["min_ade_m"] + 1e-9  # one power, not the max per metric
+    with pytest.raises(ValueError, match="reduce 'max'"):
+        results.summary("CA", benchmark.UNWRAPPED, "smooth_turn", "max")
+    records = benchmark.records_of(results)
+    assert {r["reduce"] for r in records} == {"original", *benchmark.REDUCTIONS}
+    assert {r["attack_convention"] for r in records} == {"scene_attack"}
