@@ -53,6 +53,10 @@ def main(argv) -> None:
         )
     except shards.NoSpaceError as error:
         raise SystemExit(f"error: {error}") from None
+    except shards.ShardError:
+        raise
+    except ValueError as error:  # nothing usable was read (every unit skipped, with reasons)
+        raise SystemExit(f"error: {error}") from None
     except (sources.SourceNotAvailable, FileExistsError, FileNotFoundError) as error:
         raise app.UsageError(str(error)) from None
     print(shards.format_summary(manifest, FLAGS.output))

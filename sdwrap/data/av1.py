@@ -44,7 +44,8 @@ polygons are made valid and mapped to the city frame. Lanes are cropped to the s
 (links to lanes outside it are removed), since a city map has thousands of lanes.
 
 Bad input (a missing or truncated file, missing columns, tags or attributes, a map of another
-city) raises ValueError naming the file and the field. In `load_sequences` a sequence that is
+city, positions spanning more than `sources.MAX_MAP_EXTENT_M`, which would crop a whole city
+map) raises ValueError naming the file and the field. In `load_sequences` a sequence that is
 well formed but cannot be used (fewer sweeps than the window, an AGENT not tracked for the whole
 window) is skipped with its reason counted (`SequenceSkipped`).
 """
@@ -62,6 +63,7 @@ import numpy as np
 import shapely
 
 from sdwrap.data.recordings import ReadResult
+from sdwrap.data.sources import MAX_MAP_EXTENT_M
 from sdwrap.scene import AgentType, Lane, Scenario
 
 DT_S = 0.1
@@ -567,6 +569,12 @@ def _scenario(
     types = [int(AgentType.VEHICLE if kind_of[t] in ("AGENT", "AV") else others_type) for t in ids]
 
     points = xy[valid]
+    span = points.max(0) - points.min(0)
+    if not np.all(span <= MAX_MAP_EXTENT_M):  # the map crop below would cover a whole city
+        raise ValueError(
+            f"{path}: columns X, Y span {span[0]:.4g} m x {span[1]:.4g} m, more than "
+            f"MAX_MAP_EXTENT_M = {MAX_MAP_EXTENT_M:g} m (an agent at an impossible position)"
+        )
     bounds = (*(points.min(0) - map_margin_m), *(points.max(0) + map_margin_m))
     return Scenario(
         scenario_id=path.stem,

@@ -23,8 +23,10 @@ centreline vertices, of the distance to the left plus the distance to the right 
 drivable area is the union (`shapely.unary_union`) of the `drivable_areas` polygons (made valid
 first). Heights (z) are ignored.
 
-Bad input (missing files, an unreadable or truncated parquet, missing columns or map fields)
-raises ValueError naming the file and the field.
+Bad input (missing files, an unreadable or truncated parquet, missing columns or map fields,
+a non-finite map coordinate, a link that is not a list of ids, a lane or boundary longer than
+`sources.MAX_LANE_LENGTH_M`, a track with two rows at one timestep) raises ValueError naming the
+file and the field.
 """
 
 from __future__ import annotations
@@ -37,7 +39,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
-from sdwrap.data.recordings import lane_width_m, midline_xy
+from sdwrap.data.recordings import lane_width_m, midline_xy, polyline_length_m
+from sdwrap.data.sources import MAX_LANE_LENGTH_M
 from sdwrap.scene import AgentType, Lane, Scenario
 
 AV2_NUM_OBSERVED = 50
@@ -106,6 +109,15 @@ def _read_tracks(path: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: column timestep is not an integer column") from error
     if len(columns["timestep"]) == 0:
         raise ValueError(f"{path}: the scenario has no rows")
+    _, track = np.unique(columns["track_id"].astype(str), return_inverse=True)
+    order = np.lexsort((columns["timestep"], track))
+    same = (np.diff(track[order]) == 0) & (np.diff(columns["timestep"][order]) == 0)
+    if same.any():
+        row = order[np.flatnonzero(same)[0]]
+        raise ValueError(
+            f"{path}: track {columns['track_id'][row]} has two rows at timestep "
+            f"{columns['timestep'][row]} (columns track_id, timestep)"
+        )
     return columns
 
 
@@ -116,10 +128,26 @@ def _xy(points, path: Path, field: str) -> np.ndarray:
         raise ValueError(f"{path}: {field} must be a list of {{x, y, z}} points") from error
     if xy.ndim != 2 or len(xy) < 2:
         raise ValueError(f"{path}: {field} has {len(xy)} point(s); at least 2 are needed")
+    if not np.isfinite(xy).all():
+        raise ValueError(f"{path}: {field} has a coordinate that is not finite")
+    return xy
+
+
+def _lane_xy(points, path: Path, field: str) -> np.ndarray:
+    """`_xy` of a lane polyline, refused beyond `MAX_LANE_LENGTH_M` (it is resampled at 1 m)."""
+    xy = _xy(points, path, field)
+    length = polyline_length_m(xy)
+    if length > MAX_LANE_LENGTH_M:
+        raise ValueError(
+            f"{path}: {field} is {length:.4g} m long, more than MAX_LANE_LENGTH_M = "
+            f"{MAX_LANE_LENGTH_M:g} m (an outlier vertex?)"
+        )
     return xy
 
 
 def _field(record: dict, key: str, path: Path, where: str):
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: {where} is a {type(record).__name__}, not a JSON object")
     if key not in record:
         raise ValueError(f"{path}: {where} has no field {key!r}")
     return record[key]
@@ -152,18 +180,24 @@ def read_map(
         if lane_type in KEPT_LANE_TYPES:
             kept[str(_field(segment, "id", path, where))] = (where, segment)
 
-    def links(ids) -> tuple[str, ...]:
-        return tuple(str(i) for i in (ids or []) if str(i) in kept)
+    def links(ids, field: str) -> tuple[str, ...]:
+        if ids is None:
+            return ()
+        if not isinstance(ids, list) or not all(isinstance(i, int | str) for i in ids):
+            raise ValueError(f"{path}: {field} is {ids!r:.80}, not a list of lane ids")
+        return tuple(str(i) for i in ids if str(i) in kept)
 
-    def neighbour(lane_id) -> str | None:
+    def neighbour(lane_id, field: str) -> str | None:
+        if lane_id is not None and not isinstance(lane_id, int | str):
+            raise ValueError(f"{path}: {field} is {lane_id!r:.80}, not a lane id")
         return str(lane_id) if lane_id is not None and str(lane_id) in kept else None
 
     lanes = {}
     for lane_id, (where, segment) in kept.items():
-        left = _xy(
+        left = _lane_xy(
             _field(segment, "left_lane_boundary", path, where), path, f"{where}.left_lane_boundary"
         )
-        right = _xy(
+        right = _lane_xy(
             _field(segment, "right_lane_boundary", path, where),
             path,
             f"{where}.right_lane_boundary",
@@ -172,14 +206,18 @@ def read_map(
             centre = midline_xy(left, right)
         else:
             field = _field(segment, "centerline", path, where)
-            centre = _xy(field, path, f"{where}.centerline")
+            centre = _lane_xy(field, path, f"{where}.centerline")
         lanes[lane_id] = Lane(
             lane_id=lane_id,
             centreline_xy=centre,
-            successors=links(_field(segment, "successors", path, where)),
-            predecessors=links(_field(segment, "predecessors", path, where)),
-            left_neighbour=neighbour(segment.get("left_neighbor_id")),
-            right_neighbour=neighbour(segment.get("right_neighbor_id")),
+            successors=links(_field(segment, "successors", path, where), f"{where}.successors"),
+            predecessors=links(
+                _field(segment, "predecessors", path, where), f"{where}.predecessors"
+            ),
+            left_neighbour=neighbour(segment.get("left_neighbor_id"), f"{where}.left_neighbor_id"),
+            right_neighbour=neighbour(
+                segment.get("right_neighbor_id"), f"{where}.right_neighbor_id"
+            ),
             width_m=lane_width_m(centre, left, right),
             is_intersection=bool(_field(segment, "is_intersection", path, where)),
         )

@@ -34,8 +34,10 @@ Note on the real files in shared/data/commonroad_ngsim: USA_US101-4_1_T-1 has 10
 (10 s), USA_Lanker-1_1_T-1 only 41 steps (4 s), so the default 50-step window gives no
 scenario for Lanker (every track counts as `tv_track_shorter_than_window`).
 
-Bad input (a missing or truncated file, a wrong root element, a missing element or attribute)
-raises ValueError naming the file and the field.
+Bad input (a missing or truncated file, a wrong root element, a missing element or attribute,
+a `timeStepSize` that is not a positive finite number, a bound longer than
+`sources.MAX_LANE_LENGTH_M`, a time grid of more than `sources.MAX_TIME_STEPS` steps) raises
+ValueError naming the file and the field.
 """
 
 from __future__ import annotations
@@ -55,8 +57,10 @@ from sdwrap.data.recordings import (
     lane_polygon,
     lane_width_m,
     midline_xy,
+    polyline_length_m,
     resample_to_grid,
 )
+from sdwrap.data.sources import MAX_LANE_LENGTH_M, MAX_TIME_STEPS
 from sdwrap.scene import AgentType, Lane
 
 SKIPPED_LANELET_TYPES = ("sidewalk", "crosswalk", "bicycleLane")
@@ -119,6 +123,12 @@ def _points(bound: ET.Element, path: Path, where: str) -> np.ndarray:
         raise ValueError(f"{path}: {where} has {len(xy)} point(s); at least 2 are needed")
     if not np.isfinite(xy).all():
         raise ValueError(f"{path}: {where} has a coordinate that is not finite")
+    length = polyline_length_m(xy)
+    if length > MAX_LANE_LENGTH_M:  # the bounds are resampled at 1 m (`midline_xy`)
+        raise ValueError(
+            f"{path}: {where} is {length:.4g} m long, more than MAX_LANE_LENGTH_M = "
+            f"{MAX_LANE_LENGTH_M:g} m (an outlier point?)"
+        )
     return xy
 
 
@@ -216,8 +226,10 @@ def read_recording(root: ET.Element, path: Path) -> Recording:
         dt_s = float(dt_text)
     except ValueError as error:
         raise ValueError(f"{path}: commonRoad@timeStepSize is {dt_text!r}, not a number") from error
-    if not dt_s > 0:
-        raise ValueError(f"{path}: commonRoad@timeStepSize is {dt_s}; it must be positive")
+    if not (dt_s > 0 and np.isfinite(dt_s)):
+        raise ValueError(
+            f"{path}: commonRoad@timeStepSize is {dt_s}; it must be positive and finite"
+        )
 
     ids, types, candidates, states, static = [], [], [], [], []
     for kind in ("dynamicObstacle", "staticObstacle"):
@@ -247,6 +259,11 @@ def read_recording(root: ET.Element, path: Path) -> Recording:
     all_steps = np.concatenate(dynamic_steps or [s[:, 0] for s in states]).astype(np.int64)
     first, last = int(all_steps.min()), int(all_steps.max())
     S = last - first + 1
+    if S > MAX_TIME_STEPS:
+        raise ValueError(
+            f"{path}: the time/exact values of the obstacles span {first}..{last}, {S} steps, more "
+            f"than MAX_TIME_STEPS = {MAX_TIME_STEPS}"
+        )
     A = len(ids)
     xy = np.zeros((A, S, 2))
     valid = np.zeros((A, S), bool)
@@ -265,7 +282,13 @@ def read_recording(root: ET.Element, path: Path) -> Recording:
 
     if abs(dt_s - DT_S) > 1e-9:
         sample_t = np.arange(S) * dt_s
-        grid_t = np.arange(int(np.floor(sample_t[-1] / DT_S + 1e-6)) + 1) * DT_S
+        grid_steps = np.floor(sample_t[-1] / DT_S + 1e-6) + 1
+        if not grid_steps <= MAX_TIME_STEPS:
+            raise ValueError(
+                f"{path}: commonRoad@timeStepSize {dt_s} over {S} steps gives a 10 Hz grid of "
+                f"{grid_steps:.4g} steps, more than MAX_TIME_STEPS = {MAX_TIME_STEPS}"
+            )
+        grid_t = np.arange(int(grid_steps)) * DT_S
         xy, valid, heading = resample_to_grid(
             sample_t, xy, valid, heading, grid_t, max_gap_s=dt_s, snap_s=1e-6
         )

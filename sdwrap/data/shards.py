@@ -616,6 +616,11 @@ def _run_task(task: tuple) -> list[tuple]:
     records (0: no limit). Events: ('skip', reason, where, message, count) for skipped
     scenarios, and
     ('record', bytes, spec, category, on-road waypoints, valid waypoints, fallback).
+
+    This is the per-unit boundary: whatever one unit or scenario raises (a `ValueError` of its
+    reader or of `make_record`, or any other exception: `sources.UNEXPECTED_ERROR`, with the
+    exception type and the line that raised it) becomes a skip event with its reason, and the
+    records built before it stay.
     """
     kind, payload, limit = task
     cfg = _WORKER
@@ -636,6 +641,11 @@ def _run_task(task: tuple) -> list[tuple]:
             )
         except _StageError as error:
             events.append(("skip", error.reason, sid, str(error.__cause__), 1))
+            continue
+        except Exception as error:  # e.g. a shapely GEOSException: a skip, not the end of the run
+            where = f"{payload} (scenario {sid})" if kind == "unit" else sid
+            message = sources.describe_error(error)
+            events.append(("skip", sources.UNEXPECTED_ERROR, where, message, 1))
             continue
         written += 1
         events.append(_record_event(record))
@@ -837,8 +847,9 @@ def preprocess(
     Raises:
       FileExistsError if `output` has a manifest and not `overwrite`; ValueError if nothing
       usable was read; `SourceNotAvailable` for a missing reader; `NoSpaceError` if the disk
-      fills up. On any error (or Ctrl-C) the shards of this run are deleted and no manifest is
-      written.
+      fills up. On any such error (or Ctrl-C) the shards of this run are deleted and no manifest
+      is written. An error of one unit or scenario is not one of them: it is a counted skip
+      with its reason (`_run_task`), and the run goes on.
     """
     from tqdm import tqdm
 
