@@ -26,6 +26,7 @@ from absl import app, flags
 
 from sdwrap import benchmark, console, zoo
 from sdwrap.centrelines import training_centreline
+from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.diagnostics import mode_diagnostics, summarise_modes
 from sdwrap.training.data import epoch_batches, prepared_shards
@@ -33,7 +34,11 @@ from sdwrap.wrapper import frame_of_training_centreline
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("models", list(zoo.BASELINES + zoo.PREDICTORS), "rows")
-flags.DEFINE_string("data", "sumo:", "SOURCE:PATH (default: embedded SUMO)")
+flags.DEFINE_string(
+    "data",
+    "sumo:",
+    "SOURCE:PATH (default sumo:, the embedded data); the sources: " + sources.describe_sources(),
+)
 flags.DEFINE_string(
     "split",
     "val",

@@ -31,6 +31,7 @@ import jax
 from absl import app, flags
 
 from sdwrap import attack, benchmark, console, report, zoo
+from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.training.data import prepared_shards
 
@@ -41,7 +42,12 @@ flags.DEFINE_list(
     f"rows, from {', '.join(zoo.BASELINES + zoo.PREDICTORS)}",
 )
 flags.DEFINE_enum("table", "all", ["main", "ablation", "all"], "which tables")
-flags.DEFINE_string("data", "sumo:", "SOURCE:PATH to evaluate on (default: embedded SUMO)")
+flags.DEFINE_string(
+    "data",
+    "sumo:",
+    "SOURCE:PATH to evaluate on (default sumo:, the embedded data); the sources: "
+    + sources.describe_sources(),
+)
 flags.DEFINE_string(
     "split",
     "val",

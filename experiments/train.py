@@ -44,7 +44,8 @@ flags.DEFINE_string(
     "data",
     "sumo:",
     "data source, SOURCE:PATH: sumo: (the embedded default, generated and cached on first use; "
-    f"PATH is the cache root), av2:DIR (e.g. av2:{_SHARED_AV2}), commonroad:DIR, ...",
+    f"PATH is the cache root), av2:DIR (e.g. av2:{_SHARED_AV2}), commonroad:DIR, ...; the "
+    "sources: " + sources.describe_sources(),
 )
 flags.DEFINE_string("split", "val", "split of the embedded SUMO dataset to evaluate on")
 flags.DEFINE_integer(

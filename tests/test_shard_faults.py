@@ -180,7 +180,7 @@ def test_the_command_line_on_a_full_disk(tmp_path):
     message = last.removeprefix("error: ")
     assert re.match(no_space_pattern(out), message), result.stderr
     assert "Traceback" not in result.stderr
-    assert sorted(os.listdir(out)) == []
+    assert not out.exists()  # the run created it, so a failed run removes it
 
 
 # ----------------------------------------------------------------------------------------------

@@ -51,13 +51,13 @@ def main(argv) -> None:
             overwrite=FLAGS.overwrite,
             progress=FLAGS.progress,
         )
-    except shards.NoSpaceError as error:
+    except (shards.NoSpaceError, FileExistsError) as error:
         raise SystemExit(f"error: {error}") from None
     except shards.ShardError:
         raise
     except ValueError as error:  # nothing usable was read (every unit skipped, with reasons)
         raise SystemExit(f"error: {error}") from None
-    except (sources.SourceNotAvailable, FileExistsError, FileNotFoundError) as error:
+    except (sources.SourceNotAvailable, FileNotFoundError) as error:
         raise app.UsageError(str(error)) from None
     print(shards.format_summary(manifest, FLAGS.output))
 

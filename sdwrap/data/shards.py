@@ -78,6 +78,7 @@ import json
 import math
 import multiprocessing
 import os
+import shutil
 import threading
 import time
 import zlib
@@ -756,13 +757,27 @@ def _record_event(record: Record) -> tuple:
     )
 
 
+@contextlib.contextmanager
+def _removed_if_failed(out: Path) -> Iterator[None]:
+    """Remove `out` if this block created it and then failed: no empty output folder is left."""
+    created = not out.exists()
+    try:
+        yield
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
 def _prepare_output(out: Path, overwrite: bool) -> Path:
     """Create `out`; refuse (or with `overwrite` remove) a finished dataset there; remove
     shards an unfinished run left."""
     manifest_path = out / MANIFEST_NAME
     if manifest_path.exists():
         if not overwrite:
-            raise FileExistsError(f"{manifest_path} exists; pass overwrite=True to replace it")
+            raise FileExistsError(
+                f"{manifest_path} exists; pass --overwrite (overwrite=True) to replace it"
+            )
         manifest_path.unlink()
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob(f"{SHARD_PREFIX}*{SHARD_SUFFIX}"):
@@ -863,58 +878,59 @@ def preprocess(
         raise ValueError(f"source {source!r} is read as one stream; it cannot take `units`")
     units = list(units)
     out = Path(output)
-    manifest_path = _prepare_output(out, overwrite)
-    configs = (scene_config, centreline_config, mix_config)
-    settings = {
-        "source": source,
-        "path": path,
-        "options": options,
-        "scene_config": scene_config,
-        "centreline_config": centreline_config,
-        "mix_config": mix_config,
-    }
-    skips = sources.SkipCounter()
-    limit = int(max_scenarios)
+    with _removed_if_failed(out):
+        manifest_path = _prepare_output(out, overwrite)
+        configs = (scene_config, centreline_config, mix_config)
+        settings = {
+            "source": source,
+            "path": path,
+            "options": options,
+            "scene_config": scene_config,
+            "centreline_config": centreline_config,
+            "mix_config": mix_config,
+        }
+        skips = sources.SkipCounter()
+        limit = int(max_scenarios)
 
-    if src.parallel_units:
-        tasks = (("unit", unit, limit) for unit in units)
-        total, unit_name = len(units), "unit"
-    else:
-        # The parent streams the scenarios and sends chunks of them to the workers.
-        stream = sources.iter_scenarios(source, path, skips, **options)
-        chunks = iter(lambda: list(itertools.islice(stream, 16)), [])
-        tasks = (("scenarios", chunk, limit) for chunk in chunks)
-        total, unit_name = (limit or None), "scenario"
+        if src.parallel_units:
+            tasks = (("unit", unit, limit) for unit in units)
+            total, unit_name = len(units), "unit"
+        else:
+            # The parent streams the scenarios and sends chunks of them to the workers.
+            stream = sources.iter_scenarios(source, path, skips, **options)
+            chunks = iter(lambda: list(itertools.islice(stream, 16)), [])
+            tasks = (("scenarios", chunk, limit) for chunk in chunks)
+            total, unit_name = (limit or None), "scenario"
 
-    bar = tqdm(total=total, desc=f"preprocess {source}", unit=unit_name, disable=not progress)
-    # The bar is closed first, so that an error message starts on a line of its own; the
-    # manifest is written inside the block, so that an error there deletes the shards too.
-    with bar, ShardWriter(out, records_per_shard) as writer:
-        tally = _Tally(writer, skips)
-        for done, events in enumerate(_ordered_results(tasks, workers, settings), 1):
-            for event in events:
+        bar = tqdm(total=total, desc=f"preprocess {source}", unit=unit_name, disable=not progress)
+        # The bar is closed first, so that an error message starts on a line of its own; the
+        # manifest is written inside the block, so that an error there deletes the shards too.
+        with bar, ShardWriter(out, records_per_shard) as writer:
+            tally = _Tally(writer, skips)
+            for done, events in enumerate(_ordered_results(tasks, workers, settings), 1):
+                for event in events:
+                    if limit and tally.written >= limit:
+                        break
+                    if event[0] == "skip":
+                        tally.skip(*event[1:])
+                    else:
+                        tally.record(*event[1:])
+                bar.update(1 if src.parallel_units else len(events))
+                bar.set_postfix(written=tally.written, skipped=skips.total, refresh=False)
+                # The share of the run done, for the space a `NoSpaceError` says the run needs.
+                writer.progress = max(
+                    tally.written / limit if limit else 0.0,
+                    done / len(units) if src.parallel_units and units else 0.0,
+                )
                 if limit and tally.written >= limit:
                     break
-                if event[0] == "skip":
-                    tally.skip(*event[1:])
-                else:
-                    tally.record(*event[1:])
-            bar.update(1 if src.parallel_units else len(events))
-            bar.set_postfix(written=tally.written, skipped=skips.total, refresh=False)
-            # The share of the run done, for the space a `NoSpaceError` says the run needs.
-            writer.progress = max(
-                tally.written / limit if limit else 0.0,
-                done / len(units) if src.parallel_units and units else 0.0,
-            )
-            if limit and tally.written >= limit:
-                break
-        writer.close()
-        manifest = tally.manifest(
-            source=source, path=path, options=options, configs=configs, units=len(units),
-            workers=workers, started=started,
-        )  # fmt: skip
-        _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
-    return manifest
+            writer.close()
+            manifest = tally.manifest(
+                source=source, path=path, options=options, configs=configs, units=len(units),
+                workers=workers, started=started,
+            )  # fmt: skip
+            _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
+        return manifest
 
 
 def format_summary(manifest: Mapping[str, Any], output: str | Path = "") -> str:

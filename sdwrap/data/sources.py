@@ -76,6 +76,7 @@ __all__ = [
     "SourceNotAvailable",
     "check_available",
     "describe_error",
+    "describe_sources",
     "implausible",
     "iter_scenarios",
     "list_units",
@@ -203,6 +204,7 @@ class Source:
       parent reads and the workers build scenes.
     plausible_only: skip the scenarios that fail `implausible` (the readers of recorded data
       files; not the simulated sumo data, nor scenarios built in code).
+    unit_hint: what one unit looks like on disk, for the error when a path holds none.
     """
 
     name: str
@@ -211,6 +213,7 @@ class Source:
     load: Callable[[str, str, Mapping[str, Any]], ReadResult | Iterable[Scenario]]
     parallel_units: bool = True
     plausible_only: bool = False
+    unit_hint: str = ""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -387,6 +390,7 @@ SOURCES: dict[str, Source] = {
             _av2_units,
             _av2_load,
             plausible_only=True,
+            unit_hint="a folder with scenario_<id>.parquet and log_map_archive_<id>.json",
         ),
         Source(
             "sumo",
@@ -401,9 +405,15 @@ SOURCES: dict[str, Source] = {
             _commonroad_units,
             _lazy_load("commonroad"),
             plausible_only=True,
+            unit_hint="a CommonRoad scenario file, <name>.xml",
         ),
         Source(
-            "av1", "Argoverse 1 forecasting CSV files", _av1_units, _av1_load, plausible_only=True
+            "av1",
+            "Argoverse 1 forecasting CSV files",
+            _av1_units,
+            _av1_load,
+            plausible_only=True,
+            unit_hint="a sequence file, <id>.csv, with the argoverse-api map_files folder beside",
         ),
         Source(
             "av2_sensor",
@@ -411,6 +421,10 @@ SOURCES: dict[str, Source] = {
             _av2_sensor_units,
             _lazy_load("av2_sensor"),
             plausible_only=True,
+            unit_hint=(
+                "a log folder with city_SE3_egovehicle.feather, annotations.feather and "
+                "map/log_map_archive_*.json"
+            ),
         ),
     )
 }
@@ -418,6 +432,11 @@ SOURCES: dict[str, Source] = {
 
 def source_names() -> tuple[str, ...]:
     return tuple(SOURCES)
+
+
+def describe_sources() -> str:
+    """'av2 (Argoverse 2 motion-forecasting scenario folders), sumo (...), ...', for --help."""
+    return ", ".join(f"{s.name} ({s.description})" for s in SOURCES.values())
 
 
 def _get(source: str) -> Source:
@@ -437,7 +456,13 @@ def list_units(source: str, path: str, **options) -> list[str]:
     src = _get(source)
     if not path and src.name != "sumo":
         raise ValueError(f"source {source!r} needs a path")
-    return src.units(path or "", options)
+    units = src.units(path or "", options)
+    if not units:
+        raise ValueError(
+            f"no {source} input found in {path}: one {source} unit is {src.unit_hint or 'missing'}"
+            f" (is --source right? the sources: {', '.join(SOURCES)})"
+        )
+    return units
 
 
 def _skipped_entries(skipped) -> Iterator[tuple[str, str, str, int]]:
