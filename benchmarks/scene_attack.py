@@ -30,7 +30,7 @@ from pathlib import Path
 import jax
 from absl import app, flags
 
-from sdwrap import attack, benchmark, console, report, zoo
+from sdwrap import attack, benchmark, breakdown, console, report, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.training.data import prepared_shards
@@ -69,6 +69,12 @@ flags.DEFINE_enum(
     "pseudo ground truth of the attacks: scene_attack reproduces scene-attack's code (the "
     "paper's Table II); exact uses the exact f' and re-times every future step",
 )  # fmt: skip
+flags.DEFINE_string(
+    "mix_of",
+    "",
+    "SOURCE:PATH of a dataset whose scene mix the tables are also reweighted to (read whole, "
+    "e.g. av2_sensor:../shared/data/av2/sensor_logs); empty: no reweighting",
+)
 flags.DEFINE_string("output_dir", "results/scene_attack", "tables, CSV, JSON and figures")
 flags.DEFINE_bool("figures", True, "draw the figures")
 flags.DEFINE_bool("progress", True, "progress bars")
@@ -138,6 +144,11 @@ def main(argv):
         f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
     )
     tables = report.paper_tables(results, FLAGS.table, header)
+    mix = None
+    if FLAGS.mix_of:
+        mix_dir = prepared_shards(FLAGS.mix_of, "all", progress=FLAGS.progress)
+        mix = breakdown.mix_of(ShardReader(mix_dir).manifest)
+    tables += "\n\n" + report.category_tables(results, mix, FLAGS.mix_of)
     print(tables)
     out = Path(FLAGS.output_dir)
     report.write_results(results, tables, out)

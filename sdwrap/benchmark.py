@@ -152,7 +152,9 @@ def _unstack(tree, count: int) -> list:
 @dataclasses.dataclass
 class Results:
     """Per-scene metrics: values[(entry, variant, setting)][metric] is (S,) for the original
-    setting and (S, G) for an attack; variants[entry] lists that entry's variants."""
+    setting and (S, G) for an attack; variants[entry] lists that entry's variants; categories
+    (S,) the scene-mix category of each scene (an index into `sdwrap.data.shards.CATEGORIES`),
+    or None when unknown."""
 
     values: dict[tuple[str, str, str], dict[str, np.ndarray]]
     variants: dict[str, tuple[str, ...]]
@@ -160,6 +162,20 @@ class Results:
     lane_prior: bool
     unranked: frozenset[str] = frozenset()
     convention: str = attack.DEFAULT_CONVENTION
+    categories: np.ndarray | None = None
+
+    def restrict(self, scenes: np.ndarray) -> Results:
+        """The results of the scenes where the (S,) bool `scenes` is True."""
+        scenes = np.asarray(scenes, bool)
+        if scenes.shape != (self.num_scenes,):
+            raise ValueError(
+                f"restrict: scenes has shape {scenes.shape}; expected ({self.num_scenes},)"
+            )
+        values = {key: {k: v[scenes] for k, v in m.items()} for key, m in self.values.items()}
+        categories = None if self.categories is None else self.categories[scenes]
+        return dataclasses.replace(
+            self, values=values, num_scenes=int(scenes.sum()), categories=categories
+        )
 
     def summary(self, entry: str, variant: str, setting: str, reduce: str = "worst"):
         """Table numbers (`metrics.summarise` units) of one cell; `reduce` over the powers of an
@@ -223,6 +239,7 @@ def run(
     g = len(powers)
     search = CentrelineSearch(workers)
     rows: dict[tuple[str, str, str], list[dict[str, np.ndarray]]] = {}
+    categories = []
     count = 0
     bar = tqdm(total=total, desc="scene attack", unit="scene", disable=not progress)
     try:
@@ -252,6 +269,7 @@ def run(
                         rows.setdefault((e.name, v, a), []).append(
                             {k: np.asarray(x).reshape(b, g)[keep] for k, x in m.items()}
                         )
+            categories.append(np.asarray(batch.example.category, np.int32)[keep])
             count += int(keep.sum())
             bar.update(int(keep.sum()))
     finally:
@@ -265,7 +283,9 @@ def run(
     }
     used = {e.name: (UNWRAPPED,) if not e.wrapped else tuple(variants) for e in entries}
     unranked = frozenset(e.name for e in entries if not e.ranked)
-    return Results(values, used, count, prior is not None, unranked, convention)
+    return Results(
+        values, used, count, prior is not None, unranked, convention, np.concatenate(categories)
+    )
 
 
 def _flatten_powers(x) -> np.ndarray:
@@ -310,14 +330,14 @@ def variant_label(variant: str, lane_prior: bool) -> tuple[str, str]:
     return label, k_hat
 
 
-def _cell(summary: dict[str, float | None], key: str) -> str:
+def format_cell(summary: dict[str, float | None], key: str) -> str:
     value = summary[key]
     if value is None:
         return "-"
     return f"{value:.3f}" if key.endswith("_m") else f"{value:.1f}"
 
 
-def _cells(results: Results):
+def entry_variants(results: Results):
     for entry, variants in results.variants.items():
         for v in variants:
             yield entry, v
@@ -327,10 +347,10 @@ def table_original(results: Results) -> tuple[list[str], list[list[str]]]:
     """Table I: original scenes, every (entry, variant)."""
     header = ["Model", "prior / selection", "K̂", *(t for _, t in TABLE1_METRICS)]
     body = []
-    for entry, v in _cells(results):
+    for entry, v in entry_variants(results):
         s = results.summary(entry, v, ORIGINAL)
         label, k_hat = variant_label(v, results.lane_prior)
-        body.append([entry, label, k_hat, *(_cell(s, k) for k, _ in TABLE1_METRICS)])
+        body.append([entry, label, k_hat, *(format_cell(s, k) for k, _ in TABLE1_METRICS)])
     return header, body
 
 
@@ -341,12 +361,12 @@ def table_attacks(results: Results, reduce: str = "worst") -> tuple[list[str], l
     for a in attacks:
         header += [f"{a} {t}" for _, t in TABLE2_METRICS]
     body = []
-    for entry, v in _cells(results):
+    for entry, v in entry_variants(results):
         row = [entry if v == UNWRAPPED else f"{entry} ({variant_label(v, results.lane_prior)[0]})",
                variant_label(v, results.lane_prior)[1]]  # fmt: skip
         for a in attacks:
             s = results.summary(entry, v, a, reduce)
-            row += [_cell(s, k) for k, _ in TABLE2_METRICS]
+            row += [format_cell(s, k) for k, _ in TABLE2_METRICS]
         body.append(row)
     return header, body
 

@@ -13,7 +13,9 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from sdwrap import attack, benchmark
+import numpy as np
+
+from sdwrap import attack, benchmark, breakdown
 from sdwrap.data.shards import ShardReader
 from sdwrap.training.data import epoch_batches
 
@@ -29,11 +31,16 @@ REDUCTION_TITLES = {
 
 def first_batches(reader: ShardReader, count: int, batch_size: int, graph_fn=None):
     """The first `count` records of `reader` in batches of `batch_size`, in shard order, the last
-    batch padded with masked copies (`benchmark.run` drops them)."""
+    batch padded with masked copies or masked beyond `count` (`benchmark.run` drops them)."""
     size = max(1, min(batch_size, count))
     kwargs = {} if graph_fn is None else {"graph_fn": graph_fn}
     batches = epoch_batches(reader, size, shuffle=False, pad_remainder=True, **kwargs)
-    return itertools.islice(batches, -(-count // size))
+    for i, batch in enumerate(itertools.islice(batches, -(-count // size))):
+        beyond = np.arange(i * size, (i + 1) * size) >= count
+        if beyond.any():
+            mask = np.asarray(batch.example.mask) & ~beyond
+            batch = dataclasses.replace(batch, example=batch.example.replace(mask=mask))
+        yield batch
 
 
 def select_variants(results: benchmark.Results, variants: Sequence[str]) -> benchmark.Results:
@@ -62,6 +69,27 @@ def paper_tables(results: benchmark.Results, table: str, header: str) -> str:
         parts += [
             "## Appendix table: aggregation variants on original scenes",
             benchmark.markdown(*benchmark.table_original(results)),
+        ]
+    return "\n\n".join(parts)
+
+
+def category_tables(
+    results: benchmark.Results, mix: dict[str, float] | None = None, mix_name: str = ""
+) -> str:
+    """The main rows by scene category (original scenes and each attack's worst-case ORP), and
+    with `mix` (`breakdown.mix_of`) the same rows reweighted to that scene mix."""
+    main = select_variants(results, MAIN_VARIANTS)
+    parts = [
+        "## By scene category of the TV's ground-truth future (attack ORP: worst case)",
+        benchmark.markdown(*breakdown.table_by_category(main)),
+    ]
+    if mix:
+        header, body, coverage = breakdown.table_reweighted(main, mix)
+        shares = ", ".join(f"{c} {100 * w:.1f}%" for c, w in mix.items() if w > 0)
+        parts += [
+            f"## Reweighted to the scene mix of {mix_name} ({shares}; its categories found here: "
+            f"{100 * coverage:.1f}% of it; attacks: worst case)",
+            benchmark.markdown(header, body),
         ]
     return "\n\n".join(parts)
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from roads import AV2_SAMPLE
 
-from sdwrap import attack, benchmark, metrics
+from sdwrap import attack, benchmark, metrics, report
 from sdwrap.data.shards import ShardReader
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.training.data import epoch_batches
@@ -172,3 +172,17 @@ def test_worst_by_orp_takes_every_metric_at_the_highest_orp_power(smooth_turn_re
     records = benchmark.records_of(results)
     assert {r["reduce"] for r in records} == {"original", *benchmark.REDUCTIONS}
     assert {r["attack_convention"] for r in records} == {"scene_attack"}
+
+
+def test_first_batches_hold_exactly_the_first_count_scenes(tiny_shards):
+    """--max_scenes=500 in batches of 16 once evaluated 512 scenes: whole batches past the count."""
+    reader = ShardReader(tiny_shards["val"])
+    for count, size in ((3, 2), (4, 2), (5, 16)):
+        count = min(count, len(reader))
+        batches = list(report.first_batches(reader, count, size))
+        kept = [
+            i * min(size, count) + j
+            for i, b in enumerate(batches)
+            for j in np.flatnonzero(np.asarray(b.example.mask))
+        ]
+        assert kept == list(range(count)), (count, size)
