@@ -233,7 +233,7 @@ def test_selection_quota_gives_what_a_scarce_category_lacks_to_the_others():
     quota = sumo._allocate(50, mix, available)
     assert sum(quota.values()) == 50
     assert quota["turn"] == 3 and quota["junction_straight"] == 0
-    assert quota["straight"] > quota["curve"] >= quota["lane_change"] > 0
+    assert quota["straight"] > quota["lane_change"] >= quota["curve"] > 0
 
 
 def test_config_rejects_an_unknown_network_kind():
@@ -244,12 +244,13 @@ def test_config_rejects_an_unknown_network_kind():
 @pytest.mark.slow
 def test_a_medium_run_keeps_tvs_on_road_and_turning(tmp_path):
     """All four kinds, 1,000 training scenarios: >= 99% of TV future waypoints on the drivable
-    area and >= 25% turning or curving TVs."""
+    area and a real sample's share of turning or curving TVs (the target mix's 13%, give or
+    take what a network lacks)."""
     config = sumo.SumoConfig(seed=1, num_train=1000, num_val=0, num_test=0)
     result = sumo.summary(config, cache_dir=tmp_path, print_summary=True)
     assert result["train"]["num_scenarios"] == 1000
     assert result["train"]["on_road_share"] >= 0.99
-    assert result["train"]["turning_share"] >= 0.25
+    assert 0.08 <= result["train"]["turning_share"] <= 0.3
     found = [
         not bool(find_centrelines(build_scene(s)).is_fallback)
         for s in sumo.load_split("train", config, cache_dir=tmp_path)[::5]

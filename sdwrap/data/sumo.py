@@ -22,7 +22,9 @@ What is generated, and how:
    vehicle is not tracked for all 50 steps, jumps (a SUMO teleport), or does not move at least
    `min_tv_path_m`. Usable candidates are labelled from the TV's noiseless future:
      turn: passes an intersection (a junction with 3+ neighbours) and turns >= `turn_min_rad`;
-     curve: net heading change >= `curve_min_rad` otherwise (curved roads, ramps, bends);
+     curve: net heading change >= `curve_min_rad` otherwise (curved roads, ramps, bends), or,
+       without a lane change, a future that ends `straight_max_lateral_m` or more to the side of
+       the straight line along the current heading (a bent street, an S-bend, a kinked junction);
      lane_change: changes lane within an edge;
      junction_straight: passes an intersection without turning;
      straight: everything else.
@@ -94,7 +96,7 @@ from sdwrap.data.sumo_networks import (
 )
 from sdwrap.scene import AgentType, Lane, Scenario
 
-GENERATOR_VERSION = 3  # bump with every change that alters the generated data
+GENERATOR_VERSION = 4  # bump with every change that alters the generated data
 SPLITS = ("train", "val", "test")
 CATEGORIES = ("turn", "curve", "lane_change", "junction_straight", "straight")
 DT_S = 0.1
@@ -129,7 +131,17 @@ class SumoConfig:
     max_scenarios_per_vehicle, min_window_gap_steps: how often one vehicle can be the TV;
     noise_*: tracking noise (see the module docstring);
     turn_min_rad, curve_min_rad: heading changes over the future that make a turn / a curve;
-    target_mix: (category, share) the selection aims at per network.
+    straight_max_lateral_m: a future ending this far to the side of the current heading's
+      straight line is no straight one (the noiseless track);
+    target_mix: (category, share) the selection aims at per network. The default follows the
+      real Argoverse 2 sensor windows in ../shared/data (417 windows of two logs, Pittsburgh
+      and Miami, labelled by `sdwrap.data.shards.classify_tv_future`; its stationary 16% left
+      out, as SUMO TVs must move `min_tv_path_m`): 80% straight, 8% turns, 5% curves, 7% lane
+      changes, the straight share split between open road and straight through a junction.
+      Generator versions up to 3 drew 30% turns and 15% curves: 58% of their TV futures ended
+      3 m or more beside CA's straight line (real windows: 10%), which put CA and the Cartesian
+      models off the road on original scenes far more often than on real data
+      (`python benchmarks/drivable_area.py`).
     """
 
     seed: int = 0
@@ -158,12 +170,13 @@ class SumoConfig:
     noise_drift_time_s: float = 2.0
     turn_min_rad: float = math.radians(30.0)
     curve_min_rad: float = math.radians(15.0)
+    straight_max_lateral_m: float = 1.0
     target_mix: tuple[tuple[str, float], ...] = (
-        ("turn", 0.3),
-        ("curve", 0.15),
-        ("lane_change", 0.15),
-        ("junction_straight", 0.1),
-        ("straight", 0.3),
+        ("turn", 0.08),
+        ("curve", 0.05),
+        ("lane_change", 0.07),
+        ("junction_straight", 0.25),
+        ("straight", 0.55),
     )
 
     def __post_init__(self):
@@ -419,7 +432,9 @@ def _candidates(tracks: _Tracks, net_map: NetworkMap, config: SumoConfig):
     skips = collections.Counter()
     if V == 0 or len(current) == 0:
         empty = np.zeros(0, np.int64)
-        found = {k: empty for k in ("vehicle", "current", "category", "heading_change_rad")}
+        found = {
+            k: empty for k in ("vehicle", "current", "category", "heading_change_rad", "lateral_m")
+        }
         return found | {"passes_intersection": empty > 0, "lane_change": empty > 0}, skips
     start, stop = current - (th - 1), current + tf + 1  # the 50-step window [start, stop)
     start_v = np.broadcast_to(start, (V, len(current)))
@@ -470,11 +485,15 @@ def _candidates(tracks: _Tracks, net_map: NetworkMap, config: SumoConfig):
     passes = _window_sum(in_intersection, cur_v + 1, stop_v) > 0
     lane_change = _window_sum(changes, cur_v, stop_v - 1) > 0
     turn = np.angle(np.exp(1j * (tracks.yaw[:, stop - 1] - tracks.yaw[:, current])))
+    heading = tracks.yaw[:, current]
+    ahead = tracks.xy[:, stop - 1] - tracks.xy[:, current]  # (V, C, 2), noiseless
+    lateral_m = np.abs(np.cos(heading) * ahead[..., 1] - np.sin(heading) * ahead[..., 0])
 
     category = np.full((V, len(current)), CATEGORIES.index("straight"), np.int8)
     category[passes] = CATEGORIES.index("junction_straight")
     category[lane_change] = CATEGORIES.index("lane_change")
-    category[np.abs(turn) >= config.curve_min_rad] = CATEGORIES.index("curve")
+    bends = (lateral_m >= config.straight_max_lateral_m) & ~lane_change
+    category[(np.abs(turn) >= config.curve_min_rad) | bends] = CATEGORIES.index("curve")
     category[passes & (np.abs(turn) >= config.turn_min_rad)] = CATEGORIES.index("turn")
 
     vehicle, column = np.nonzero(usable)
@@ -483,6 +502,7 @@ def _candidates(tracks: _Tracks, net_map: NetworkMap, config: SumoConfig):
         "current": current[column],
         "category": category[vehicle, column],
         "heading_change_rad": turn[vehicle, column],
+        "lateral_m": lateral_m[vehicle, column],
         "passes_intersection": passes[vehicle, column],
         "lane_change": lane_change[vehicle, column],
     }
