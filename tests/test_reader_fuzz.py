@@ -429,27 +429,21 @@ needs_commonroad = pytest.mark.skipif(not COMMONROAD.exists(), reason="CommonRoa
 needs_sensor = pytest.mark.skipif(not SENSOR_LOG.exists(), reason="AV2 sensor log not available")
 
 
-@needs_av2
-@pytest.mark.parametrize("name", list(AV2_CASES))
-def test_av2_corruption_is_one_skip(name, tmp_path, tmp_path_factory):
-    run_case("av2", name, AV2_CASES[name], tmp_path, tmp_path_factory)
+CORRUPTIONS = [
+    pytest.param(source, name, cases[name], marks=marks, id=f"{source}: {name}")
+    for source, cases, marks in (
+        ("av2", AV2_CASES, needs_av2),
+        ("commonroad", COMMONROAD_CASES, needs_commonroad),
+        ("av1", AV1_CASES, ()),
+        ("av2_sensor", SENSOR_CASES, needs_sensor),
+    )
+    for name in cases
+]
 
 
-@needs_commonroad
-@pytest.mark.parametrize("name", list(COMMONROAD_CASES))
-def test_commonroad_corruption_is_one_skip(name, tmp_path, tmp_path_factory):
-    run_case("commonroad", name, COMMONROAD_CASES[name], tmp_path, tmp_path_factory)
-
-
-@pytest.mark.parametrize("name", list(AV1_CASES))
-def test_av1_corruption_is_one_skip(name, tmp_path, tmp_path_factory):
-    run_case("av1", name, AV1_CASES[name], tmp_path, tmp_path_factory)
-
-
-@needs_sensor
-@pytest.mark.parametrize("name", list(SENSOR_CASES))
-def test_av2_sensor_corruption_is_one_skip(name, tmp_path, tmp_path_factory):
-    run_case("av2_sensor", name, SENSOR_CASES[name], tmp_path, tmp_path_factory)
+@pytest.mark.parametrize(("source", "name", "corrupt"), CORRUPTIONS)
+def test_a_corrupt_unit_is_one_skip(source, name, corrupt, tmp_path, tmp_path_factory):
+    run_case(source, name, corrupt, tmp_path, tmp_path_factory)
 
 
 @needs_av2
