@@ -44,8 +44,11 @@ TRAIN_CONFIGS = {
         epochs=3, batch_size=32, learning_rate=1e-3, lr_boundaries=(2,), lr_factors=(0.1,),
         checkpoint_every=200, max_eval_scenes=500,
     ),
+    # MultiPath++: 12 epochs (was 4: 4 took 6 minutes on 2 cores with the cached records, and
+    # the val curve still fell steeply, ORP 43.6 -> 22.5 -> 17.4 -> 13.9% after epochs 1-4; 12
+    # took 15 minutes and ended at 4.0%, generator version 4, 2026-12-20).
     "mpp": TrainConfig(
-        epochs=4, batch_size=32, learning_rate=1e-3, lr_boundaries=(3,), lr_factors=(0.3,),
+        epochs=12, batch_size=32, learning_rate=1e-3, lr_boundaries=(9,), lr_factors=(0.3,),
         grad_clip=0.4, checkpoint_every=200, max_eval_scenes=500,
     ),
 }  # fmt: skip
