@@ -84,20 +84,22 @@ def reweighted_summary(
     setting: str,
     mix: Mapping[str, float],
     reduce: str = "worst",
+    parts_by_category: Mapping[str, Results] | None = None,
 ) -> tuple[dict[str, float | None], float]:
     """(summary as if the scenes had `mix`'s category shares, coverage of `mix`).
 
     Each metric is sum_c w_c m_c over the categories c that the scenes have and `mix` gives a
     positive share, w renormalised over those with a defined (non-NaN) m_c; None where the
     metric is None (top-1 metrics of an unranked entry) or no category defines it; the scene
-    counts (`num_*`) are the sums over those categories.
+    counts (`num_*`) are the sums over those categories. `parts_by_category`: `by_category` of
+    `results`, when the caller already has it (a table asks for every row and setting).
     """
     unknown = sorted(set(mix) - set(CATEGORIES))
     if unknown:
         raise ValueError(f"mix: unknown categories {unknown}; expected some of {CATEGORIES}")
     parts = {
         c: (float(mix[c]), r.summary(entry, variant, setting, reduce))
-        for c, r in by_category(results).items()
+        for c, r in (parts_by_category or by_category(results)).items()
         if mix.get(c, 0.0) > 0
     }
     total = sum(max(float(w), 0.0) for w in mix.values())
@@ -156,10 +158,11 @@ def table_reweighted(
     for a in attacks:
         header += [f"{a} {t}" for _, t in TABLE2_METRICS]
     body, coverage = [], 0.0
+    parts = by_category(results)
     for entry, v in entry_variants(results):
         row = _row_label(results, entry, v)
         for setting in (ORIGINAL, *attacks):
-            s, coverage = reweighted_summary(results, entry, v, setting, mix, reduce)
+            s, coverage = reweighted_summary(results, entry, v, setting, mix, reduce, parts)
             row += [format_cell(s, k) for k, _ in TABLE2_METRICS]
         body.append(row)
     return header, body, coverage
