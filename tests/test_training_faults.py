@@ -85,7 +85,10 @@ def test_a_resumed_run_after_a_bit_flip_falls_back_and_ends_bit_identical(
     _flip_bit(_array_file(tmp_path / "checkpoints" / "6"), seed=0)
     resumed = train(task, reader, None, CONFIG, tmp_path, resume=True)
     out = capsys.readouterr().out
-    assert str(tmp_path / "checkpoints" / "6") in out and "state_sha256" in out
+    # Which of Orbax's files is largest, and so where the bit lands, varies between runs: a flip
+    # in compressed data fails TensorStore's read, one in raw float data fails state_sha256.
+    # Either way the warning names the step and the run falls back to step 3.
+    assert f"checkpoint {tmp_path / 'checkpoints' / '6'} is unreadable" in out
     assert leaves_equal(resumed["params"], whole["params"])
 
 
