@@ -21,7 +21,9 @@ from sdwrap.models.multipath import (
     abstract_params,
     covariance,
     featurize,
+    last_valid_step,
     mixture_nll,
+    mixture_with_classifier_loss,
     multipath_model,
     winner_takes_all_nll,
 )
@@ -297,10 +299,35 @@ def test_winner_takes_all_is_the_winners_nll_plus_its_cross_entropy(seed):
         assert float(again) == pytest.approx(float(got), rel=1e-6)
 
 
-def test_winner_takes_all_loss_trains_the_closest_mode(scenes):
-    """With loss='winner_takes_all' the training loss is the WTA term (the mixture NLL is kept
-    as a diagnostic) and it falls when overfitting two scenes; an unknown loss is named."""
-    model = multipath_model(dataclasses.replace(TINY, loss="winner_takes_all"), SCENE)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_mixture_with_classifier_trains_gaussians_by_the_nll_and_weights_by_the_endpoint(seed):
+    """Its value is the mixture NLL plus -log softmax(logits)[winner]; its gradient reaches the
+    logits only through the cross-entropy and the Gaussians only through the mixture NLL."""
+    _, target, valid, mix = _random_mixture(seed)
+    target, valid = jnp.asarray(target, jnp.float32), jnp.asarray(valid)
+    winner = 1
+    got = mixture_with_classifier_loss(mix, target, valid, winner)
+    log_p = jax.nn.log_softmax(mix.logits)
+    assert float(got) == pytest.approx(float(mixture_nll(mix, target, valid) - log_p[winner]))
+    grads = jax.grad(mixture_with_classifier_loss)(mix, target, valid, winner)
+    np.testing.assert_allclose(
+        grads.logits, jax.nn.softmax(mix.logits) - jax.nn.one_hot(winner, 3), atol=1e-6
+    )
+    nll_grads = jax.grad(mixture_nll)(mix, target, valid)
+    for field in ("mean", "a", "b", "c"):
+        np.testing.assert_allclose(getattr(grads, field), getattr(nll_grads, field), atol=1e-6)
+
+
+def test_last_valid_step_is_the_endpoint_the_metrics_score():
+    valid = jnp.array([[True, True, False, True, False], [False] * 5, [True] * 5])
+    assert last_valid_step(valid).tolist() == [3, 0, 4]
+
+
+@pytest.mark.parametrize("loss_name", ["winner_takes_all", "mixture_with_classifier"])
+def test_the_alternative_losses_train(scenes, loss_name):
+    """Either alternative loss is what training minimises (the mixture NLL is kept as a
+    diagnostic) and it falls when overfitting two scenes; an unknown loss is named."""
+    model = multipath_model(dataclasses.replace(TINY, loss=loss_name), SCENE)
     params = model.init(jax.random.key(0), scenes[0], None)
     batch = jax.tree.map(lambda *x: jnp.stack(x), *scenes)
     tx = optax.adam(3e-3)
@@ -321,7 +348,10 @@ def test_winner_takes_all_loss_trains_the_closest_mode(scenes):
     for i in range(150):
         params, opt, loss, aux = step(params, opt, jax.random.key(i))
         losses.append(float(loss))
-    assert "wta_nll" in aux and np.allclose(aux["wta_nll"].mean(), losses[-1], rtol=1e-5)
+    if loss_name == "winner_takes_all":
+        assert np.allclose(aux["wta_nll"].mean(), losses[-1], rtol=1e-5)
+    else:
+        assert "min_fde_m" in aux and np.all(aux["min_fde_m"] >= 0)
     assert np.mean(losses[-10:]) < losses[0] - 10.0, (losses[0], losses[-10:])
     with pytest.raises(ValueError, match="loss='hinge'"):
         multipath_model(dataclasses.replace(TINY, loss="hinge"), SCENE)

@@ -150,6 +150,10 @@ class MultiPathConfig:
     # original MultiPath's hard anchor assignment and MTR. Under the mixture NLL the weights
     # learn which Gaussian explains the future best, which for the summed 30-step likelihood
     # favours broad modes; WTA trains them to say which mode's mean is closest.
+    # "mixture_with_classifier": the full-mixture NLL trains the means and covariances (the
+    # weights enter it as constants), and the cross-entropy towards the mode whose endpoint is
+    # closest trains the weights: every mode keeps the mixture's soft regression, and the
+    # weights learn what MR1 and the top-1 rank score.
     loss: str = "mixture"
 
     @property
@@ -219,7 +223,7 @@ class InputWidths:
         return cls(state=13, diff=11, mcg=24, road=27, num_future=80)
 
 
-LOSSES = ("mixture", "winner_takes_all")
+LOSSES = ("mixture", "winner_takes_all", "mixture_with_classifier")
 
 
 def resolve_config(config: str | MultiPathConfig) -> MultiPathConfig:
@@ -733,6 +737,21 @@ def _mode_log_likelihoods(m: Mixture, target, valid):
     return -jnp.sum(jnp.where(valid[None], step, 0.0), -1)
 
 
+def mixture_with_classifier_loss(mixture: Mixture, target, valid, endpoint_winner):
+    """The mixture NLL with the weights held constant, plus the cross-entropy of the logits
+    towards mode `endpoint_winner`: gradients reach the Gaussians only through the first term
+    and the logits only through the second."""
+    held = mixture.replace(logits=jax.lax.stop_gradient(mixture.logits))
+    regression = mixture_nll(held, target, valid)
+    return regression - jax.nn.log_softmax(mixture.logits)[endpoint_winner]
+
+
+def last_valid_step(valid):
+    """Index of the last True step of `valid` (Tf,) (0 when none is)."""
+    steps = jnp.arange(valid.shape[-1])
+    return jnp.max(jnp.where(valid, steps, 0), axis=-1)
+
+
 def winner_takes_all_nll(mixture: Mixture, target, valid, winner):
     """The NLL of mode `winner` alone plus the cross-entropy of the logits towards it."""
     log_p = jax.nn.log_softmax(mixture.logits)
@@ -845,6 +864,11 @@ def multipath_model(
         nll = mixture_nll(m, normalised, valid)
         if cfg.loss == "mixture":
             return nll, {"nll": nll, "min_ade_m": jnp.min(ade)}
+        if cfg.loss == "mixture_with_classifier":
+            fde = err[:, last_valid_step(valid)]
+            winner = jnp.argmin(jax.lax.stop_gradient(fde))
+            total = mixture_with_classifier_loss(m, normalised, valid, winner)
+            return total, {"nll": nll, "min_ade_m": jnp.min(ade), "min_fde_m": jnp.min(fde)}
         winner = jnp.argmin(jax.lax.stop_gradient(ade))
         wta = winner_takes_all_nll(m, normalised, valid, winner)
         return wta, {"nll": nll, "wta_nll": wta, "min_ade_m": jnp.min(ade)}
@@ -866,7 +890,9 @@ __all__ = [
     "featurize",
     "init_params",
     "measure_feature_stats",
+    "last_valid_step",
     "mixture_nll",
+    "mixture_with_classifier_loss",
     "multipath_model",
     "resolve_config",
     "winner_takes_all_nll",
