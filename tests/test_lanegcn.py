@@ -456,8 +456,6 @@ def test_forward_and_backward_under_jit_and_vmap(model, scenes, batched):
     assert pred.trajectories.shape == (2, 6, NUM_FUTURE, 2)
     np.testing.assert_allclose(np.asarray(pred.probabilities).sum(-1), 1.0, rtol=1e-5)
     assert np.asarray(pred.mode_mask).all()
-    probs = np.asarray(pred.probabilities)
-    assert (np.diff(probs, axis=-1) <= 1e-7).all()  # sorted by score
     (loss, aux), grads = loss_grad(params, batch, graph_batch)
     assert np.isfinite(float(loss)) and float(loss) > 0
     leaves = jax.tree_util.tree_leaves(grads)

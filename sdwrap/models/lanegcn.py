@@ -686,8 +686,10 @@ def lanegcn_model(
 
     init(rng, scene, graph) -> params (nested dict of arrays).
     apply(params, scene, graph) -> `Prediction`: the TV's K trajectories (K, Tf, 2) in the
-      scene's frame, sorted by score, probabilities = softmax of the scores, all modes valid
-      (uncalibrated: `calibrate_probabilities`, `sdwrap.calibration`).
+      scene's frame in head order, probabilities = softmax of the scores, all modes valid
+      (uncalibrated: `calibrate_probabilities`, `sdwrap.calibration`). The official PredNet
+      sorts the modes by score; every metric here takes the most probable mode by argmax, and
+      head order lets `benchmarks/modes.py` show which heads ever win.
     loss(params, scene, graph, rng) -> (per-scene loss, diagnostics): the official loss on every
       actor with a known future (`supervise_all_actors`), against `scene.future_xy` in the
       scene's frame. Diagnostics: loss, cls_loss, reg_loss, the sums and counts behind them
@@ -713,12 +715,10 @@ def lanegcn_model(
         check_graph(graph, limits)
         scene = model_view(scene, graph, cfg.max_agents)
         reg, cls, _ = bind(params)(featurize(scene), graph, 1)
-        order = jnp.argsort(-cls[0])
-        scores = cls[0][order]
         return Prediction(
-            trajectories=reg[0][order],
-            probabilities=jax.nn.softmax(scores),
-            mode_mask=jnp.ones(scores.shape, bool),
+            trajectories=reg[0],
+            probabilities=jax.nn.softmax(cls[0]),
+            mode_mask=jnp.ones(cls[0].shape, bool),
         )
 
     def loss(params, scene, graph, rng):
