@@ -10,7 +10,9 @@ For every row, on the first `--max_scenes` scenes of the split, two views:
 Per view: how often each mode is the min-FDE mode, the mean endpoint-error rank of the most
 probable mode (0 = best, random = 2.5 for six modes), the mean correlation between a mode's
 probability and its path length, the mean sorted probabilities, and each mode's endpoint mean
-and spread (x ahead, y to the left [m]). Rows without a checkpoint are skipped with a note.
+and spread (x ahead, y to the left [m]). For rows with ranking probabilities, misses by the
+TV's speed: MR1 beside the best mode's miss rate (the floor a perfect ranking leaves), per speed
+bin, so a dataset of faster TVs shows as such. Rows without a checkpoint are skipped with a note.
 Writes <output_dir>/modes.md and modes.json.
 """
 
@@ -28,7 +30,7 @@ from sdwrap import benchmark, console, zoo
 from sdwrap.centrelines import training_centreline
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
-from sdwrap.diagnostics import mode_diagnostics, summarise_modes
+from sdwrap.diagnostics import misses_by_speed, mode_diagnostics, summarise_modes
 from sdwrap.training.data import epoch_batches, prepared_shards
 from sdwrap.wrapper import frame_of_training_centreline
 
@@ -102,7 +104,7 @@ def main(argv):
     scenes = min(len(reader), FLAGS.max_scenes) if FLAGS.max_scenes else len(reader)
     wants_sd = any(n.endswith("_sd") for n in FLAGS.models)
     prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None
-    summary_rows, detail, records, skipped = [], [], [], []
+    summary_rows, detail, records, skipped, speed_rows = [], [], [], [], []
     for name in FLAGS.models:
         try:
             r = zoo.restored(name, reader, FLAGS.runs) if name in zoo.PREDICTORS else None
@@ -130,6 +132,15 @@ def main(argv):
                 f"{s['prob_travel_corr']:.2f}" if ranked else "-",
                 _fmt(s["sorted_probability"][:3]) if ranked else "-",
             ])  # fmt: skip
+            if view == "output" and ranked:
+                for b in misses_by_speed(values):
+                    high = "" if math.isinf(b["high_mps"]) else f"{b['high_mps']:.0f}"
+                    speed_rows.append([
+                        entry.name, f"{b['low_mps']:.0f}-{high}", str(b["scenes"]),
+                        f"{100 * b['share']:.1f}", f"{100 * b['mr1']:.1f}",
+                        f"{100 * b['best_mode_miss']:.1f}", f"{b['top1_rank']:.2f}",
+                    ])  # fmt: skip
+                records[-1]["by_speed"] = misses_by_speed(values)
             for k in range(len(s["win_share"])):
                 detail.append([entry.name, view, str(k), f"{100 * s['win_share'][k]:.1f}",
                                _fmt(s["endpoint_mean"][k], 1), _fmt(s["endpoint_std"][k], 1),
@@ -161,6 +172,23 @@ def main(argv):
             detail,
         ),
     ]
+    if speed_rows:
+        parts += [
+            "## Misses by the TV's speed (what the benchmark scores; MR1 and the best mode's "
+            "miss rate at 2 m, the floor a perfect ranking would leave MR1 at)",
+            benchmark.markdown(
+                [
+                    "Model",
+                    "speed [m/s]",
+                    "scenes",
+                    "share [%]",
+                    "MR1 [%]",
+                    "best mode misses [%]",
+                    "top-1 rank",
+                ],
+                speed_rows,
+            ),  # fmt: skip
+        ]
     if skipped:
         parts.append("Skipped (no checkpoint):\n" + "\n".join(f"- {s}" for s in skipped))
     text = "\n\n".join(parts)

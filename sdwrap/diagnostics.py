@@ -29,7 +29,8 @@ def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Arra
         probable mode (0 = it is the best; NaN where undefined);
       'fde' (K,): each mode's FDE at the last valid ground-truth step (inf for masked modes);
       'endpoint' (K, 2): each mode's last waypoint; 'travel' (K,): its path length [m];
-      'probability' (K,): renormalised over the valid modes; 'mode_mask' (K,).
+      'probability' (K,): renormalised over the valid modes; 'mode_mask' (K,);
+      'tv_speed' (): the TV's speed at the last history step [m/s].
     """
     traj = jnp.asarray(prediction.trajectories, jnp.float32)
     mask = jnp.asarray(prediction.mode_mask).astype(bool)
@@ -50,6 +51,7 @@ def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Arra
         "travel": start + jnp.sum(steps, axis=-1),
         "probability": metrics.renormalise_probabilities(prediction.probabilities, mask),
         "mode_mask": mask,
+        "tv_speed": jnp.linalg.norm(scene.agent_velocity[0, -1]),
     }
 
 
@@ -99,3 +101,35 @@ def _mean_row_correlation(a: np.ndarray, b: np.ndarray) -> float:
         if x.size >= 2 and np.std(x) > 1e-9 and np.std(y) > 1e-9:
             values.append(np.corrcoef(x, y)[0, 1])
     return float(np.mean(values)) if values else float("nan")
+
+
+SPEED_BINS_MPS = (0.0, 5.0, 10.0, 15.0)
+MISS_M = 2.0  # metrics.miss_rate_top1's threshold
+
+
+def misses_by_speed(values: dict[str, np.ndarray], bins=SPEED_BINS_MPS) -> list[dict]:
+    """Per TV speed bin [bins[i], bins[i + 1]) (the last open): the share of scenes in it, MR1
+    (the most probable mode ends more than 2 m off), the best mode's miss rate (the floor a
+    perfect ranking would leave MR1 at) and the mean top-1 rank. Endpoint errors grow with the
+    distance travelled, so a dataset of faster TVs misses more at the same 2 m threshold."""
+    winner = np.asarray(values["winner"])
+    have = winner >= 0
+    fde = np.asarray(values["fde"])[have]
+    top1 = np.asarray(values["top1"])[have]
+    speed = np.asarray(values["tv_speed"])[have]
+    rank = np.asarray(values["top1_rank"])[have]
+    top_fde = np.take_along_axis(fde, top1[:, None], axis=1)[:, 0]
+    best_fde = np.min(fde, axis=1)
+    rows = []
+    edges = (*bins, np.inf)
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        pick = (speed >= lo) & (speed < hi)
+        n = int(pick.sum())
+        rows.append({
+            "low_mps": float(lo), "high_mps": float(hi), "scenes": n,
+            "share": n / max(int(have.sum()), 1),
+            "mr1": float(np.mean(top_fde[pick] > MISS_M)) if n else float("nan"),
+            "best_mode_miss": float(np.mean(best_fde[pick] > MISS_M)) if n else float("nan"),
+            "top1_rank": float(np.mean(rank[pick])) if n else float("nan"),
+        })  # fmt: skip
+    return rows

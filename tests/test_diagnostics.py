@@ -10,20 +10,22 @@ import numpy as np
 import pytest
 from roads import AV2_SAMPLE
 
-from sdwrap.diagnostics import mode_diagnostics, summarise_modes
+from sdwrap.diagnostics import misses_by_speed, mode_diagnostics, summarise_modes
 from sdwrap.scene import Prediction
 
 ROOT = Path(__file__).resolve().parents[1]
 TF = 30
 
 
-def _scene(end_x: float, valid_steps: int = TF):
+def _scene(end_x: float, valid_steps: int = TF, speed: float = 10.0):
     t = np.linspace(0.1, 1.0, TF, dtype=np.float32)
     future = np.zeros((2, TF, 2), np.float32)
     future[0, :, 0] = end_x * t
     valid = np.zeros((2, TF), bool)
     valid[0, :valid_steps] = True
-    return SimpleNamespace(future_xy=future, future_valid=valid)
+    velocity = np.zeros((2, 20, 2), np.float32)
+    velocity[0, -1] = (0.6 * speed, 0.8 * speed)
+    return SimpleNamespace(future_xy=future, future_valid=valid, agent_velocity=velocity)
 
 
 def _prediction(ends_x, probabilities, mask=None):
@@ -78,6 +80,26 @@ def test_summary_counts_wins_and_a_constant_weighting():
     np.testing.assert_allclose(s["sorted_probability"], [3 / 6, 2 / 6, 1 / 6], atol=1e-6)
     assert s["top1_rank"] == pytest.approx((2 + 1 + 2) / 3)
     np.testing.assert_allclose(s["endpoint_std"][:, 0], 0.0, atol=1e-5)
+
+
+def test_misses_by_speed_split_mr1_from_the_best_modes_floor():
+    """Modes end 10 / 20 / 30 m ahead, mode 0 most probable. Slow TV (3 m/s) ending at 10.5 m:
+    top-1 hits. TVs at 12 m/s ending at 19 and 31 m: top-1 misses, the best mode hits in both.
+    A TV at 20 m/s ending at 45 m: every mode misses."""
+    pred = _prediction([10, 20, 30], [0.5, 0.3, 0.2])
+    scenes = [_scene(10.5, speed=3.0), _scene(19.0, speed=12.0), _scene(31.0, speed=12.0),
+              _scene(45.0, speed=20.0)]  # fmt: skip
+    values = jax.tree.map(
+        lambda *x: np.stack(x), *[jax.tree.map(np.asarray, mode_diagnostics(pred, s))
+                                  for s in scenes]
+    )  # fmt: skip
+    np.testing.assert_allclose(values["tv_speed"], [3, 12, 12, 20], rtol=1e-6)
+    rows = misses_by_speed(values)
+    assert [r["scenes"] for r in rows] == [1, 0, 2, 1]
+    assert [r["share"] for r in rows] == [0.25, 0.0, 0.5, 0.25]
+    assert rows[0]["mr1"] == 0.0 and rows[2]["mr1"] == 1.0 and rows[3]["mr1"] == 1.0
+    assert rows[2]["best_mode_miss"] == 0.0 and rows[3]["best_mode_miss"] == 1.0
+    assert np.isnan(rows[1]["mr1"]) and rows[2]["top1_rank"] == pytest.approx(1.5)
 
 
 @pytest.mark.skipif(not AV2_SAMPLE.exists(), reason="AV2 sample not available")
