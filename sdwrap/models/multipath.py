@@ -179,6 +179,11 @@ CONFIGS = {
         mcg_blocks=3,
         max_other_agents=16,
         max_road_segments=256,
+        # The weights trained towards the least-FDE mode, not by the mixture NLL: on generator
+        # version 4 at the 12-epoch budget (500 val scenes, 2026-12-21), MR1 72.4 -> 66.2%,
+        # the top mode's endpoint-error rank 2.15 -> 1.93, minADE 0.956 -> 0.954 m, ORP 4.0 ->
+        # 4.6%. `paper` keeps MPA's mixture NLL.
+        loss="mixture_with_classifier",
     ),
     # For tests: the smallest widths that keep every part.
     "tiny": MultiPathConfig(
