@@ -100,7 +100,13 @@ def _rows(names: list[str], wants_sd: bool) -> list[str]:
             plan = ["lane_scorer", *missing]  # the SD predictors validate with its prior
         for name in plan:  # said before any of it starts: each run takes a while on a CPU
             cfg = zoo.train_config(name)
-            print(f"plan: train {name} first ({cfg.epochs} epochs, batch {cfg.batch_size})")
+            print(
+                f"plan: train {name} first ({cfg.epochs} epochs, batch {cfg.batch_size}; about "
+                f"{zoo.estimated_train_minutes(name)} min on 2 CPU cores)"
+            )
+        if plan:
+            total = sum(zoo.estimated_train_minutes(n) for n in plan)
+            print(f"plan: about {total} min of training before the first table")
         for name in plan:
             _train(name)
     return names

@@ -52,6 +52,22 @@ TRAIN_CONFIGS = {
         grad_clip=0.4, checkpoint_every=200, max_eval_scenes=500,
     ),
 }  # fmt: skip
+# Wall minutes of each default budget, measured on 2 CPU cores with nothing else running
+# (generator version 4, 2026-12-20/21): the estimate a benchmark prints before it trains. The
+# DO and NH rows train like their Cartesian row.
+TRAIN_MINUTES_2_CORES = {
+    "lane_scorer": 4, "lanegcn": 14, "lanegcn_sd": 16, "mpp": 21, "mpp_sd": 25,
+}  # fmt: skip
+
+
+def estimated_train_minutes(name: str) -> int:
+    """About how long `train_named(name)` takes at its default budget on 2 CPU cores."""
+    if name in TRAIN_MINUTES_2_CORES:
+        return TRAIN_MINUTES_2_CORES[name]
+    family, frame, _ = parse_model_name(name)
+    return TRAIN_MINUTES_2_CORES[family + ("_sd" if frame == "sd" else "")]
+
+
 # The paper: LaneGCN 36 epochs, batch 32, lr 1e-3 then 1e-4 from epoch 32; MultiPath++ 100
 # epochs, batch 128, lr 1e-4 halved every 20 epochs.
 PAPER_TRAIN_CONFIGS = {

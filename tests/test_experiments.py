@@ -38,3 +38,12 @@ def test_train_entry_point_offers_every_model_and_names_them_on_a_typo():
     for name in ("ca_sd", "lane_scorer", "lanegcn", "lanegcn_sd", "lanegcn_do", "lanegcn_nh",
                  "mpp", "mpp_sd", "mpp_do", "mpp_nh"):  # fmt: skip
         assert name in done.stderr
+
+
+def test_every_learned_row_has_a_training_time_estimate_for_the_plan():
+    from sdwrap import zoo
+
+    minutes = {name: zoo.estimated_train_minutes(name) for name in zoo.LEARNED}
+    assert all(isinstance(m, int) and m > 0 for m in minutes.values()), minutes
+    assert minutes["mpp_do"] == minutes["mpp_nh"] == minutes["mpp"]
+    assert minutes["lanegcn_sd"] == zoo.TRAIN_MINUTES_2_CORES["lanegcn_sd"]
