@@ -153,7 +153,11 @@ class MultiPathConfig:
     # "mixture_with_classifier": the full-mixture NLL trains the means and covariances (the
     # weights enter it as constants), and the cross-entropy towards the mode whose endpoint is
     # closest trains the weights: every mode keeps the mixture's soft regression, and the
-    # weights learn what MR1 and the top-1 rank score.
+    # weights learn what MR1 and the top-1 rank score. Measured against "mixture" (small, 12
+    # epochs, generator version 4, 500 val scenes, 2026-12-21): Cartesian MR1 72.4 -> 66.2%,
+    # top-1 rank 2.15 -> 1.93, minADE 0.956 -> 0.954 m, ORP 4.0 -> 4.6%; but through the
+    # wrapper MultiPath++-SD's minADE 0.697 -> 0.751 m and MR1 74.2 -> 75.0%, so it is an
+    # option, not the default.
     loss: str = "mixture"
 
     @property
@@ -179,11 +183,6 @@ CONFIGS = {
         mcg_blocks=3,
         max_other_agents=16,
         max_road_segments=256,
-        # The weights trained towards the least-FDE mode, not by the mixture NLL: on generator
-        # version 4 at the 12-epoch budget (500 val scenes, 2026-12-21), MR1 72.4 -> 66.2%,
-        # the top mode's endpoint-error rank 2.15 -> 1.93, minADE 0.956 -> 0.954 m, ORP 4.0 ->
-        # 4.6%. `paper` keeps MPA's mixture NLL.
-        loss="mixture_with_classifier",
     ),
     # For tests: the smallest widths that keep every part.
     "tiny": MultiPathConfig(
