@@ -133,14 +133,15 @@ def main(argv):
                 _fmt(s["sorted_probability"][:3]) if ranked else "-",
             ])  # fmt: skip
             if view == "output" and ranked:
-                for b in misses_by_speed(values):
+                by_speed = misses_by_speed(values)
+                records[-1]["by_speed"] = by_speed
+                for b in by_speed:
                     high = "" if math.isinf(b["high_mps"]) else f"{b['high_mps']:.0f}"
                     speed_rows.append([
                         entry.name, f"{b['low_mps']:.0f}-{high}", str(b["scenes"]),
                         f"{100 * b['share']:.1f}", f"{100 * b['mr1']:.1f}",
                         f"{100 * b['best_mode_miss']:.1f}", f"{b['top1_rank']:.2f}",
                     ])  # fmt: skip
-                records[-1]["by_speed"] = misses_by_speed(values)
             for k in range(len(s["win_share"])):
                 detail.append([entry.name, view, str(k), f"{100 * s['win_share'][k]:.1f}",
                                _fmt(s["endpoint_mean"][k], 1), _fmt(s["endpoint_std"][k], 1),

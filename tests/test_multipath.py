@@ -21,7 +21,6 @@ from sdwrap.models.multipath import (
     abstract_params,
     covariance,
     featurize,
-    last_valid_step,
     mixture_nll,
     mixture_with_classifier_loss,
     multipath_model,
@@ -316,11 +315,6 @@ def test_mixture_with_classifier_trains_gaussians_by_the_nll_and_weights_by_the_
     nll_grads = jax.grad(mixture_nll)(mix, target, valid)
     for field in ("mean", "a", "b", "c"):
         np.testing.assert_allclose(getattr(grads, field), getattr(nll_grads, field), atol=1e-6)
-
-
-def test_last_valid_step_is_the_endpoint_the_metrics_score():
-    valid = jnp.array([[True, True, False, True, False], [False] * 5, [True] * 5])
-    assert last_valid_step(valid).tolist() == [3, 0, 4]
 
 
 @pytest.mark.parametrize("loss_name", ["winner_takes_all", "mixture_with_classifier"])

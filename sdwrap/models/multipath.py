@@ -74,6 +74,7 @@ import numpy as np
 from flax import nnx, struct
 
 from sdwrap.frenet import wrap_angle
+from sdwrap.metrics import mode_errors
 from sdwrap.models.base import Model, no_graph
 from sdwrap.models.nnx_functional import functional
 from sdwrap.scene import AgentType, Prediction, Scene, SceneConfig
@@ -750,12 +751,6 @@ def mixture_with_classifier_loss(mixture: Mixture, target, valid, endpoint_winne
     return regression - jax.nn.log_softmax(mixture.logits)[endpoint_winner]
 
 
-def last_valid_step(valid):
-    """Index of the last True step of `valid` (Tf,) (0 when none is)."""
-    steps = jnp.arange(valid.shape[-1])
-    return jnp.max(jnp.where(valid, steps, 0), axis=-1)
-
-
 def winner_takes_all_nll(mixture: Mixture, target, valid, winner):
     """The NLL of mode `winner` alone plus the cross-entropy of the logits towards it."""
     log_p = jax.nn.log_softmax(mixture.logits)
@@ -869,7 +864,7 @@ def multipath_model(
         if cfg.loss == "mixture":
             return nll, {"nll": nll, "min_ade_m": jnp.min(ade)}
         if cfg.loss == "mixture_with_classifier":
-            fde = err[:, last_valid_step(valid)]
+            _, fde, _ = mode_errors(m.mean * out_scale + out_mean, target, valid)
             winner = jnp.argmin(jax.lax.stop_gradient(fde))
             total = mixture_with_classifier_loss(m, normalised, valid, winner)
             return total, {"nll": nll, "min_ade_m": jnp.min(ade), "min_fde_m": jnp.min(fde)}
@@ -894,7 +889,6 @@ __all__ = [
     "featurize",
     "init_params",
     "measure_feature_stats",
-    "last_valid_step",
     "mixture_nll",
     "mixture_with_classifier_loss",
     "multipath_model",
