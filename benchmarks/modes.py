@@ -2,7 +2,7 @@
 
     python benchmarks/modes.py [--models=mpp,mpp_sd,...] [--max_scenes=500] [--data=sumo:]
 
-For every row, on the first `--max_scenes` scenes of the split, two views:
+For every row, on `--max_scenes` scenes of the split (see the flag), two views:
   model   the predictor's own K modes in its training frame (the TV frame for a Cartesian row,
           the frame of the ground-truth centreline C* for an SD row), i.e. its anchors / heads;
   output  what the benchmark scores: the Cartesian prediction, or an SD row's K-hat = 6 after
@@ -31,7 +31,7 @@ from sdwrap.centrelines import training_centreline
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.diagnostics import misses_by_speed, mode_diagnostics, summarise_modes
-from sdwrap.training.data import epoch_batches, prepared_shards
+from sdwrap.training.data import epoch_batches, evaluation_shards
 from sdwrap.wrapper import frame_of_training_centreline
 
 FLAGS = flags.FLAGS
@@ -47,7 +47,12 @@ flags.DEFINE_string(
     "train, val or test (sdwrap.data.splits: a source's train/ val/ test/ folders, else a hash "
     "split of its logs), or all: a source read whole, for transfer",
 )
-flags.DEFINE_integer("max_scenes", 500, "scenes (0: all)")
+flags.DEFINE_integer(
+    "max_scenes", 500,
+    "scenes (0: all): the first ones of the embedded SUMO data, of a dataset in files or logs "
+    "a sample across them (--sample_seed)",
+)  # fmt: skip
+flags.DEFINE_integer("sample_seed", 0, "seed of the --max_scenes sample of a dataset's units")
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
 flags.DEFINE_string("output_dir", "results/modes", "modes.md and modes.json")
@@ -100,7 +105,9 @@ def _fmt(values, digits=2) -> str:
 
 def main(argv):
     del argv
-    reader = ShardReader(prepared_shards(FLAGS.data, FLAGS.split))
+    reader = ShardReader(
+        evaluation_shards(FLAGS.data, FLAGS.split, FLAGS.max_scenes, FLAGS.sample_seed)
+    )
     scenes = min(len(reader), FLAGS.max_scenes) if FLAGS.max_scenes else len(reader)
     wants_sd = any(n.endswith("_sd") for n in FLAGS.models)
     prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None

@@ -419,6 +419,48 @@ def test_preprocess_refuses_to_overwrite_and_limits_scenarios(tmp_path):
     assert again["summary"]["written"] == 3
 
 
+def test_a_sample_is_drawn_across_units_and_only_it_is_built(tmp_path, monkeypatch):
+    """`sample_seed` with `max_scenarios`: every unit gives an equal share spread over its
+    length (first and last window), in a seeded unit order, and only those scenes are built;
+    without a seed the first unit fills the budget alone."""
+    units = ["u0", "u1", "u2", "u3"]
+
+    def load(path, unit, options):
+        del path, options
+        for k in range(10):  # ten windows of one log
+            sc = straight_road()
+            sc.scenario_id = f"{unit}-{k}"
+            yield sc
+
+    monkeypatch.setitem(
+        sources.SOURCES, "fake", sources.Source("fake", "test", lambda p, o: units, load)
+    )
+    built = []
+    make_record = shards.make_record
+    monkeypatch.setattr(
+        shards, "make_record", lambda sc, *a: built.append(sc.scenario_id) or make_record(sc, *a)
+    )
+    manifest = shards.preprocess(
+        "fake", "x", tmp_path / "s0", scene_config=SMALL, workers=1, max_scenarios=8,
+        sample_seed=0, progress=False,
+    )  # fmt: skip
+    ids = [r.scenario_id for r in shards.ShardReader(tmp_path / "s0")]
+    assert sorted(ids) == sorted(f"{u}-{k}" for u in units for k in (0, 9))
+    assert built == ids  # nothing else was built
+    assert manifest["summary"]["sample"] == {"seed": 0, "per_unit": 2}
+    order = [i.split("-")[0] for i in ids[::2]]
+    assert order == [units[i] for i in np.random.default_rng(0).permutation(4)]
+    first = shards.preprocess(
+        "fake", "x", tmp_path / "first", scene_config=SMALL, workers=1, max_scenarios=8,
+        progress=False,
+    )  # fmt: skip
+    assert [r.scenario_id for r in shards.ShardReader(tmp_path / "first")] == [
+        f"u0-{k}" for k in range(8)
+    ]
+    assert first["summary"]["sample"] is None
+    assert shards.spread_indices(10, 3) == [0, 4, 9] and shards.spread_indices(2, 5) == [0, 1]
+
+
 @needs_av2
 def test_cli_on_the_av2_sample(tmp_path):
     out = tmp_path / "shards"

@@ -612,9 +612,11 @@ class _EventSkips(sources.SkipCounter):
 def _run_task(task: tuple) -> list[tuple]:
     """Run one task in a worker, returning its events in order.
 
-    A task is ('unit', unit, limit): read a unit of the source in the worker, or
+    A task is ('unit', unit, limit[, spread]): read a unit of the source in the worker, or
     ('scenarios', [Scenario, ...], limit): scenarios the parent read. It stops after `limit`
-    records (0: no limit). Events: ('skip', reason, where, message, count) for skipped
+    records (0: no limit); with `spread` a unit's `limit` scenarios are spread evenly over all
+    of its scenarios instead of being its first ones (a sample of a long log, not its first
+    seconds). Events: ('skip', reason, where, message, count) for skipped
     scenarios, and
     ('record', bytes, spec, category, on-road waypoints, valid waypoints, fallback).
 
@@ -623,12 +625,16 @@ def _run_task(task: tuple) -> list[tuple]:
     exception type and the line that raised it) becomes a skip event with its reason, and the
     records built before it stay.
     """
-    kind, payload, limit = task
+    kind, payload, limit, *spread = task
     cfg = _WORKER
     events: list[tuple] = []
     if kind == "unit":
         skips = _EventSkips(events)
         scenarios = sources.load_unit(cfg["source"], cfg["path"], payload, skips, **cfg["options"])
+        if limit and spread and spread[0]:
+            # Reading a unit is cheap beside building its scenes: build only the chosen ones.
+            scenarios = list(scenarios)
+            scenarios = [scenarios[i] for i in spread_indices(len(scenarios), limit)]
     else:
         scenarios = payload
     written = 0
@@ -651,6 +657,22 @@ def _run_task(task: tuple) -> list[tuple]:
         written += 1
         events.append(_record_event(record))
     return events
+
+
+def spread_indices(count: int, limit: int) -> list[int]:
+    """`min(count, limit)` indices spread evenly over range(count), first and last included."""
+    if count <= limit:
+        return list(range(count))
+    return sorted({round(i * (count - 1) / max(limit - 1, 1)) for i in range(limit)})
+
+
+def sampled_units(units: Sequence[str], max_scenarios: int, seed: int) -> tuple[list[str], int]:
+    """The units to read for a sample of about `max_scenarios` scenes drawn across all of
+    them, and the scenes to take from each: every unit (in an order shuffled by `seed`) gives
+    an equal share, spread over its length, while it has that many."""
+    order = np.random.default_rng(seed).permutation(len(units))
+    share = -(-max_scenarios // max(len(units), 1))
+    return [units[i] for i in order], share
 
 
 def _ordered_results(tasks: Iterator[tuple], workers: int, settings: dict) -> Iterator[list]:
@@ -708,7 +730,9 @@ class _Tally:
         self.waypoints += waypoints
         self.fallbacks += fallback
 
-    def manifest(self, *, source, path, options, configs, units, workers, started) -> dict:
+    def manifest(
+        self, *, source, path, options, configs, units, workers, started, sample=None
+    ) -> dict:
         if not self.written:
             raise ValueError(
                 f"no usable scenario in {source} {path}: {units} unit(s), skipped "
@@ -737,6 +761,8 @@ class _Tally:
                 "centreline_fallbacks": self.fallbacks,
                 "workers": workers,
                 "seconds": round(time.time() - started, 3),
+                # How the scenes were drawn: None, the first ones in unit order.
+                "sample": sample,
             },
             "created_unix_s": round(time.time(), 3),
         }
@@ -840,6 +866,7 @@ def preprocess(
     overwrite: bool = False,
     progress: bool = True,
     units: Sequence[str] | None = None,
+    sample_seed: int | None = None,
 ) -> dict[str, Any]:
     """Read a dataset, build scenes and centrelines in parallel, write shards and a manifest.
 
@@ -852,6 +879,9 @@ def preprocess(
         results are written in the order of the units.
       max_scenarios: stop after writing this many scenes (0: all). The skips met on the way are
         counted, including all those a reader reported for a unit it was stopped in.
+      sample_seed: with `max_scenarios`, draw the scenes across the units instead of taking
+        the first ones (`sampled_units`: units in a shuffled order, an equal share of each,
+        spread over its length), building only those; None: the first `max_scenarios`.
       records_per_shard: records per ArrayRecord file.
       overwrite: replace an existing shard directory (its shards are deleted first).
       progress: show a tqdm progress bar.
@@ -891,8 +921,14 @@ def preprocess(
         }
         skips = sources.SkipCounter()
         limit = int(max_scenarios)
+        sample = None
 
-        if src.parallel_units:
+        if src.parallel_units and limit and sample_seed is not None:
+            units, share = sampled_units(units, limit, sample_seed)
+            sample = {"seed": sample_seed, "per_unit": share}
+            tasks = (("unit", unit, share, True) for unit in units)
+            total, unit_name = len(units), "unit"
+        elif src.parallel_units:
             tasks = (("unit", unit, limit) for unit in units)
             total, unit_name = len(units), "unit"
         else:
@@ -927,7 +963,7 @@ def preprocess(
             writer.close()
             manifest = tally.manifest(
                 source=source, path=path, options=options, configs=configs, units=len(units),
-                workers=workers, started=started,
+                workers=workers, started=started, sample=sample,
             )  # fmt: skip
             _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
         return manifest

@@ -89,14 +89,18 @@ def shard_directory(
     centreline_config: CentrelineConfig = CentrelineConfig(),
     max_scenarios: int = 0,
     split_config: SplitConfig = SplitConfig(),
+    sample_seed: int | None = None,
 ) -> Path:
     """Where `prepared_shards` caches `data` ('SOURCE:PATH'). The key covers the source, path,
-    split (and how it is drawn), `max_scenarios`, the shard config hash and, for the generated
+    split (and how it is drawn), `max_scenarios` (and the seed of its sample), the shard config
+    hash and, for the generated
     SUMO data, the generator's own hash (`sumo.config_hash`: its config, `GENERATOR_VERSION` and
     the SUMO version), so a changed setting or generator gives a new directory."""
     source, path = parse_data(data)
     config_hash = shards.config_hash(scene_config, centreline_config, shards.MixConfig())
     key = [source, str(Path(path).resolve()) if path else "", {"split": split}, max_scenarios]
+    if max_scenarios and sample_seed is not None:
+        key.append({"sample_seed": sample_seed})
     key.append(config_hash)
     if source == "sumo":
         from sdwrap.data import sumo  # SUMO is only needed for the generated source
@@ -117,6 +121,7 @@ def prepared_shards(
     centreline_config: CentrelineConfig = CentrelineConfig(),
     max_scenarios: int = 0,
     split_config: SplitConfig = SplitConfig(),
+    sample_seed: int | None = None,
     workers: int = 2,
     progress: bool = True,
 ) -> Path:
@@ -124,7 +129,9 @@ def prepared_shards(
     preprocessed on first use and cached. `split`: train, val or test (`sdwrap.data.splits`:
     the train/ val/ test/ folders of a dataset laid out that way, else a hash split of its units
     drawn by `split_config`; the SUMO dataset has train and val of its own), or all, the whole
-    source. The split's size is printed. A directory without a manifest (an interrupted run), or
+    source. The split's size is printed. `max_scenarios` keeps that many scenes: the first ones,
+    or with `sample_seed` a sample drawn across the split's units, the only ones preprocessed
+    (`shards.preprocess`). A directory without a manifest (an interrupted run), or
     one that fails the cheap checks of opening it (manifest checksum, shards present with their
     sizes), is rebuilt with a message on stderr; damage only found while reading records is a
     `ShardError` saying to delete it.
@@ -134,7 +141,7 @@ def prepared_shards(
     options = {"split": split} if source == "sumo" else {}
     directory = shard_directory(
         data, split, scene_config=scene_config, centreline_config=centreline_config,
-        max_scenarios=max_scenarios, split_config=split_config,
+        max_scenarios=max_scenarios, split_config=split_config, sample_seed=sample_seed,
     )  # fmt: skip
     if line:
         print(line, file=sys.stderr, flush=True)
@@ -158,8 +165,24 @@ def prepared_shards(
         overwrite=True,
         progress=progress,
         units=units,
+        sample_seed=sample_seed,
     )
     return directory
+
+
+def evaluation_shards(
+    data: str, split: str, max_scenes: int, sample_seed: int = 0, progress: bool = True
+) -> Path:
+    """The shards a benchmark evaluates `max_scenes` scenes of (0: all) from. A source read in
+    units (files, logs) gets a sample drawn across them by `sample_seed`, and only that sample
+    is preprocessed; a streamed source (the generated SUMO data, cached whole once) is
+    prepared whole and the benchmark takes its first `max_scenes`."""
+    source, _ = parse_data(data)
+    if not max_scenes or not sources.SOURCES[source].parallel_units:
+        return prepared_shards(data, split, progress=progress)
+    return prepared_shards(
+        data, split, max_scenarios=max_scenes, sample_seed=sample_seed, progress=progress
+    )
 
 
 def _stack_padded(*leaves) -> np.ndarray:
