@@ -218,6 +218,33 @@ def test_lanegcn_over_its_nearest_lanes_trains_with_the_batch_pooled_loss(reader
     assert load_calibration(tmp_path, out["step"]) == pytest.approx(out["temperature"], rel=1e-6)
 
 
+def test_a_checkpoint_is_not_restored_into_a_model_built_differently(readers, tmp_path):
+    """LaneGCN's output frame changes no parameter shape: a checkpoint of scene-frame heads
+    would restore into actor-frame heads without complaint. The model config recorded with
+    every checkpoint (and in run.json) makes resuming and restoring refuse it, naming the
+    setting; the same config restores."""
+    import dataclasses
+
+    from sdwrap.models import lanegcn as lg
+    from sdwrap.training.tasks import predictor_task
+
+    cfg = dataclasses.replace(lg.get_config("tiny"), max_lanes=16, max_agents=8)
+    task = predictor_task(lg.lanegcn_model(cfg))
+    config = TrainConfig(epochs=1, batch_size=8, max_steps=2, progress=False)
+    train(task, readers[0], None, config, tmp_path)
+    assert (
+        json.loads((tmp_path / "run.json").read_text())["model_config"]["output_frame"] == "scene"
+    )
+    assert restore_params(task, readers[0], tmp_path, config) is not None
+    other = predictor_task(lg.lanegcn_model(dataclasses.replace(cfg, output_frame="actor")))
+    message = "output_frame='scene' there, 'actor' here"
+    with pytest.raises(ValueError, match=message):
+        restore_params(other, readers[0], tmp_path, config)
+    with pytest.raises(ValueError, match=message):
+        train(other, readers[0], None, TrainConfig(epochs=2, batch_size=8, progress=False),
+              tmp_path, resume=True)  # fmt: skip
+
+
 def test_the_graph_cache_returns_each_scene_its_own_graph(readers):
     """Keyed by content: a cached graph equals a fresh one, and a scene that differs only in
     one lane link gets its own graph (a cache keyed by scenario id would hand it the first's)."""

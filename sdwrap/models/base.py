@@ -47,6 +47,9 @@ class Model:
     calibrate_probabilities: `apply`'s probabilities only rank the modes (scores not trained as
       a likelihood), so training fits them a temperature (`sdwrap.calibration`) that evaluation
       and the benchmark apply.
+    config: the settings it was built from (a dataclass, or None): recorded with every
+      checkpoint, so that a checkpoint is never restored into a model built differently with
+      the same parameter shapes (another output frame or loss, say).
     """
 
     name: str
@@ -56,3 +59,4 @@ class Model:
     graph_fn: Callable[[Scene], Graph] = no_graph
     pool_loss: Callable[[dict[str, jax.Array]], jax.Array] | None = None
     calibrate_probabilities: bool = False
+    config: Any = None

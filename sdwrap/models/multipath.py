@@ -872,7 +872,9 @@ def multipath_model(
         wta = winner_takes_all_nll(m, normalised, valid, winner)
         return wta, {"nll": nll, "wta_nll": wta, "min_ade_m": jnp.min(ade)}
 
-    return Model(name="multipath", init=init, apply=apply, loss=loss, graph_fn=no_graph)
+    return Model(
+        name="multipath", init=init, apply=apply, loss=loss, graph_fn=no_graph, config=cfg
+    )
 
 
 __all__ = [

@@ -57,6 +57,8 @@ class Task:
     fit(params, example, graph) -> `sdwrap.calibration.fit_data` of one example, for tasks
       whose probabilities are calibrated: the loop then fits a temperature on training scenes
       after every epoch (`calibration.json`) and calls `evaluate(..., temperature)` with it.
+    model_config: the model's settings as JSON (`config_record`), recorded in every checkpoint
+      and checked when one is restored (`check_model_config`); None: not checked.
     """
 
     name: str
@@ -66,6 +68,37 @@ class Task:
     graph_fn: Callable = no_graph
     pool_loss: Callable | None = None
     fit: Callable | None = None
+    model_config: dict[str, Any] | None = None
+
+
+def config_record(config: Any) -> dict[str, Any] | None:
+    """A model config dataclass as plain JSON (its class name and fields); None for None."""
+    if config is None:
+        return None
+    fields = json.loads(json.dumps(dataclasses.asdict(config), default=str))
+    return {"class": type(config).__name__, **fields}
+
+
+def check_model_config(task: Task, meta: dict[str, Any], where: Path) -> None:
+    """Refuse a checkpoint made by a model built differently from `task`'s (the same parameter
+    shapes would restore without complaint and predict something else)."""
+    recorded = meta.get(MODEL_CONFIG_KEY)
+    if recorded is None or task.model_config is None:
+        return  # made before configs were recorded, or a task without one
+    # A field added to a config since (its default keeping the old behaviour) is no conflict.
+    diff = sorted(
+        k for k in set(recorded) & set(task.model_config)
+        if recorded[k] != task.model_config[k]
+    )  # fmt: skip
+    if diff:
+        parts = ", ".join(f"{k}={recorded[k]!r} there, {task.model_config[k]!r} here" for k in diff)
+        raise ValueError(
+            f"checkpoint {where} was made by a model with other settings ({parts}); train a "
+            "new run in another workdir, or build the model with the settings it was trained with"
+        )
+
+
+MODEL_CONFIG_KEY = "model_config"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,6 +373,7 @@ def _train(task, train_reader, val_reader, config, workdir: Path, resume, extra_
         if restored is not None:
             step, state, meta = restored
             restored_from = checkpoints.directory / str(step)
+            check_model_config(task, meta, restored_from)
             if meta.get("steps_per_epoch") != steps_per_epoch:
                 raise ValueError(
                     f"checkpoint {step} in {workdir} was made with "
@@ -356,6 +390,7 @@ def _train(task, train_reader, val_reader, config, workdir: Path, resume, extra_
         "config": dataclasses.asdict(config),
         "steps_per_epoch": steps_per_epoch,
         "devices": devices,
+        MODEL_CONFIG_KEY: task.model_config,
         **(extra_meta or {}),
     }
     if primary:
@@ -389,7 +424,10 @@ def _train(task, train_reader, val_reader, config, workdir: Path, resume, extra_
         return summary
 
     def save(at_step: int) -> None:
-        meta = {"step": at_step, "steps_per_epoch": steps_per_epoch, "task": task.name}
+        meta = {
+            "step": at_step, "steps_per_epoch": steps_per_epoch, "task": task.name,
+            MODEL_CONFIG_KEY: task.model_config,
+        }  # fmt: skip
         # Every process calls it (Orbax synchronises them); process 0 writes.
         checkpoints.save(at_step, distributed.host_copy(state), meta)
 
@@ -486,7 +524,10 @@ def restore_run(task: Task, reader: ShardReader, workdir: str | Path, config: Tr
         restored = checkpoints.restore(state)
     finally:
         checkpoints.close()
-    return None if restored is None else (restored[0], restored[1]["params"])
+    if restored is None:
+        return None
+    check_model_config(task, restored[2], checkpoints.directory / str(restored[0]))
+    return restored[0], restored[1]["params"]
 
 
 def restore_params(task: Task, reader: ShardReader, workdir: str | Path, config: TrainConfig):

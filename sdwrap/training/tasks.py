@@ -13,7 +13,7 @@ from sdwrap.centrelines import training_centreline
 from sdwrap.data.shards import Example
 from sdwrap.models.base import Model
 from sdwrap.models.lane_scorer import LaneScorerConfig, LaneScorerModel, heading_baseline
-from sdwrap.training.loop import Task
+from sdwrap.training.loop import Task, config_record
 from sdwrap.wrapper import frame_of_training_centreline, wrap_predict
 
 
@@ -46,7 +46,9 @@ def lane_scorer_task(config: LaneScorerConfig = LaneScorerConfig(), history_step
             "num_centrelines": jnp.sum(lines.mask).astype(jnp.float32),
         }
 
-    return Task("lane_scorer", init, loss, evaluate), model
+    record = config_record(config)
+    record["history_steps"] = history_steps
+    return Task("lane_scorer", init, loss, evaluate, model_config=record), model
 
 
 def drop_tv_history(scene):
@@ -148,4 +150,5 @@ def predictor_task(
     return Task(
         name or model.name, init, loss, evaluate, model.graph_fn, model.pool_loss,
         fit=fit if model.calibrate_probabilities else None,
+        model_config=config_record(model.config),
     )  # fmt: skip
