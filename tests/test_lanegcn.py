@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from flax import nnx
 from roads import NUM_FUTURE, NUM_HISTORY, arc, graph, lane_area, line, then_straight
 
 from sdwrap.centrelines import find_centrelines
@@ -154,7 +155,6 @@ def test_upsampling_is_pytorch_linear_with_align_corners_false():
 
 
 def test_conv_padding_is_symmetric_like_pytorch():
-    from flax import nnx
 
     conv = lg.ConvGN(1, 1, 3, 2, False, nnx.Rngs(0))
     kernel = np.asarray(conv.conv.kernel[...])[:, 0, 0]
@@ -376,6 +376,33 @@ def test_featurize_keeps_the_last_contiguous_run_of_the_history():
     assert not np.asarray(feats.node_meta).any()
 
 
+def test_actor_frame_heads_turn_with_the_actor_and_scene_frame_heads_ignore_its_heading():
+    """With `output_frame="actor"` a head's offsets are in the actor's heading frame: the same
+    features with the heading turned by 90 deg give the offsets turned by 90 deg; the official
+    `"scene"` heads give the same offsets whatever the heading."""
+    x = jax.random.normal(jax.random.key(0), (3, TINY.n_actor))
+    ctr = jnp.array([[1.0, 2.0], [-5.0, 0.0], [0.0, 0.0]])
+    for frame in ("scene", "actor"):
+        net = lg.PredNet(dataclasses.replace(TINY, output_frame=frame), nnx.Rngs(0))
+        reg0, _ = net(x, ctr, jnp.zeros(3))
+        reg90, _ = net(x, ctr, jnp.full(3, math.pi / 2))
+        off0, off90 = reg0 - ctr[:, None, None], reg90 - ctr[:, None, None]
+        expected = jnp.stack([-off0[..., 1], off0[..., 0]], -1) if frame == "actor" else off0
+        np.testing.assert_allclose(off90, expected, atol=1e-5)
+        assert not np.allclose(off0, expected) or frame == "scene"
+    with pytest.raises(ValueError, match="output_frame"):
+        dataclasses.replace(TINY, output_frame="world")
+
+
+def test_the_actors_own_heading_reaches_the_heads_after_the_crop():
+    """The heading the actor-frame heads turn by is each kept agent's current heading."""
+    scene = chain_scene(fork_scenario())
+    view = lg.model_view(scene, lg.lanegcn_model(TINY, SCENE).graph_fn(scene), 2)
+    feats = lg.featurize(view)
+    np.testing.assert_allclose(feats.actor_heading, scene.agent_heading[:2, -1])
+    assert view.agent_velocity.shape[0] == view.agent_type.shape[0] == 2
+
+
 def test_radius_pairs_keep_the_nearest_within_the_radius():
     recv = jnp.array([[0.0, 0.0], [10.0, 0.0], [50.0, 0.0]])
     send = jnp.array([[1.0, 0.0], [7.0, 0.0], [10.0, 4.0], [0.0, 0.5]])
@@ -441,6 +468,30 @@ def test_loss_matches_the_official_definition():
     assert got == pytest.approx(reference_loss(reg, cls, gt, has, TINY), rel=1e-5)
     assert float(terms["reg_count"]) == 30 + 20 + 30
     assert float(terms["cls_count"]) > 0
+
+
+def test_supervising_codirectional_actors_drops_exactly_the_oncoming_ones(model, scenes):
+    """`supervise_heading_max_rad=pi/2`: an actor heading against the TV is left out of the
+    loss exactly as if its future were unknown; the TV stays supervised whatever its heading,
+    and with every actor heading along the TV the loss is the official one."""
+    scene = jax.tree.map(jnp.asarray, scenes[0])
+    params = model.init(jax.random.key(1), scene, None)
+    graph = model.graph_fn(scenes[0])
+    codir = lg.lanegcn_model(
+        dataclasses.replace(TINY, supervise_heading_max_rad=math.pi / 2), SCENE
+    )
+
+    def loss(m, s):
+        return float(m.loss(params, s, graph, jax.random.key(0))[0])
+
+    assert np.abs(np.asarray(scene.agent_heading)[:3, -1]).max() < 0.5
+    assert loss(codir, scene) == pytest.approx(loss(model, scene), rel=1e-6)
+    oncoming = scene.replace(agent_heading=scene.agent_heading.at[1:].set(math.pi))
+    unknown = oncoming.replace(future_valid=oncoming.future_valid.at[1:].set(False))
+    assert loss(codir, oncoming) == pytest.approx(loss(model, unknown), rel=1e-6)
+    assert loss(codir, oncoming) != pytest.approx(loss(model, oncoming), rel=1e-4)
+    tv_back = scene.replace(agent_heading=scene.agent_heading.at[0].set(math.pi))
+    assert loss(codir, tv_back) == pytest.approx(loss(model, tv_back), rel=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -74,6 +74,15 @@ class LaneGCNConfig:
     cls_coef, reg_coef, margin, cls_threshold_m, cls_ignore_m: the loss (`lanegcn_loss_terms`).
     supervise_all_actors: the official loss trains on every actor with a known future; False
       supervises the TV (agent 0) only.
+    supervise_heading_max_rad: supervise only the actors whose current heading is within this
+      of the scene's x axis (the TV's heading), the TV always; None: every actor. Heads shared
+      by all actors and regressing in the scene's frame otherwise give one head to oncoming
+      traffic, which points behind the TV.
+    output_frame: "scene" (official): each head regresses positions in the scene's frame, so
+      with every actor supervised a head can specialise in actors that drive against the TV
+      (oncoming traffic) and point behind the TV itself; "actor": each head regresses in the
+      actor's own heading frame (rotated to the scene's frame after the head), so a head means
+      the same motion for every actor.
     max_lanes, max_agents: the model reads only the lane pieces nearest to the TV (chosen on
       the host, `lanegcn_graph.nearest_pieces`) and the agents nearest to it (a Scene orders
       agents TV first, then by distance); None reads the whole scene. The cost of a step is
@@ -103,11 +112,17 @@ class LaneGCNConfig:
     cls_threshold_m: float = 2.0
     cls_ignore_m: float = 0.2
     supervise_all_actors: bool = True
+    supervise_heading_max_rad: float | None = None
+    output_frame: str = "scene"
     max_lanes: int | None = None
     max_agents: int | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "actor_channels", tuple(self.actor_channels))
+        if self.output_frame not in ("scene", "actor"):
+            raise ValueError(
+                f"LaneGCNConfig.output_frame={self.output_frame!r}; expected 'scene' or 'actor'"
+            )
 
 
 CONFIGS = {
@@ -428,13 +443,15 @@ class AttDest(nnx.Module):
 
 
 class PredNet(nnx.Module):
-    """K regression heads and AttDest scoring: (A, n), ctr (A, 2) -> reg (A, K, Tf, 2) positions
-    (the actor's centre added), cls (A, K) raw scores. The endpoints fed to AttDest are
-    detached, as in the official code."""
+    """K regression heads and AttDest scoring: (A, n), ctr (A, 2), heading (A,) -> reg
+    (A, K, Tf, 2) positions in the scene's frame (the actor's centre added), cls (A, K) raw
+    scores. With `output_frame="actor"` the heads' offsets are rotated by each actor's heading
+    first. The endpoints fed to AttDest are detached, as in the official code."""
 
     def __init__(self, cfg: LaneGCNConfig, rngs: nnx.Rngs):
         n = cfg.n_actor
         self.num_modes, self.num_future = cfg.num_modes, cfg.num_future
+        self.actor_frame = cfg.output_frame == "actor"
         for k in range(cfg.num_modes):
             setattr(self, f"head{k}", LinearRes(n, rngs))
             setattr(self, f"head{k}_out", _dense(n, 2 * cfg.num_future, True, rngs))
@@ -442,7 +459,7 @@ class PredNet(nnx.Module):
         self.cls = LinearRes(n, rngs)
         self.cls_out = _dense(n, 1, True, rngs)
 
-    def __call__(self, x, ctr):
+    def __call__(self, x, ctr, heading):
         reg = jnp.stack(
             [
                 getattr(self, f"head{k}_out")(getattr(self, f"head{k}")(x))
@@ -450,7 +467,12 @@ class PredNet(nnx.Module):
             ],
             axis=1,
         )
-        reg = reg.reshape(x.shape[0], self.num_modes, self.num_future, 2) + ctr[:, None, None, :]
+        reg = reg.reshape(x.shape[0], self.num_modes, self.num_future, 2)
+        if self.actor_frame:
+            c, s = jnp.cos(heading)[:, None, None], jnp.sin(heading)[:, None, None]
+            x_, y_ = reg[..., 0], reg[..., 1]
+            reg = jnp.stack([c * x_ - s * y_, s * x_ + c * y_], -1)
+        reg = reg + ctr[:, None, None, :]
         mode_features = self.att_dest(x, ctr, jax.lax.stop_gradient(reg[:, :, -1]))
         cls = self.cls_out(self.cls(mode_features))[..., 0]
         return reg, cls
@@ -466,13 +488,15 @@ class Features:
 
     actor_feats (A, Th, 3): displacement to the previous step and a validity flag over the last
       contiguous run of valid steps ending at the current step (zeros elsewhere);
-    actor_ctrs (A, 2): current positions; actor_mask (A,): present at the current step;
+    actor_ctrs (A, 2): current positions; actor_heading (A,): current headings [rad], zero
+      where absent; actor_mask (A,): present at the current step;
     node_ctrs (N, 2), node_feats (N, 2): segment midpoints and vectors; node_mask (N,);
     node_meta (N, 4): LaneGCN's turn / control / intersection flags, zeros (not in a Scene).
     """
 
     actor_feats: jax.Array
     actor_ctrs: jax.Array
+    actor_heading: jax.Array
     actor_mask: jax.Array
     node_ctrs: jax.Array
     node_feats: jax.Array
@@ -495,6 +519,9 @@ def model_view(scene: Scene, graph: LaneGraph, max_agents: int | None) -> Scene:
     a = slice(0, max_agents)
     return scene.replace(
         agent_xy=scene.agent_xy[a],
+        agent_heading=scene.agent_heading[a],
+        agent_velocity=scene.agent_velocity[a],
+        agent_type=scene.agent_type[a],
         agent_valid=scene.agent_valid[a],
         agent_mask=scene.agent_mask[a],
         future_xy=scene.future_xy[a],
@@ -523,6 +550,7 @@ def featurize(scene: Scene) -> Features:
     return Features(
         actor_feats=actor_feats,
         actor_ctrs=actor_ctrs,
+        actor_heading=jnp.where(actor_mask, scene.agent_heading[:, -1], 0.0),
         actor_mask=actor_mask,
         node_ctrs=ctr,
         node_feats=vec,
@@ -592,9 +620,11 @@ class LaneGCN(nnx.Module):
             actors = getattr(self, f"a2a_att{i}")(actors, a_xy, actors, a_xy, a2a)
         dropped = sum(jnp.maximum(q.wanted - q.valid.shape[0], 0) for q in (a2m, a2a))
 
+        a_heading = feats.actor_heading
         if num_actors_out is not None:
             actors, a_xy = actors[:num_actors_out], a_xy[:num_actors_out]
-        reg, cls = self.pred_net(actors, a_xy)
+            a_heading = a_heading[:num_actors_out]
+        reg, cls = self.pred_net(actors, a_xy, a_heading)
         return reg, cls, dropped
 
 
@@ -733,8 +763,12 @@ def lanegcn_model(
         feats = featurize(scene)
         reg, cls, dropped = bind(params)(feats, graph)
         supervised = feats.actor_mask
+        is_tv = jnp.arange(supervised.shape[0]) == 0
         if not cfg.supervise_all_actors:
-            supervised = supervised & (jnp.arange(supervised.shape[0]) == 0)
+            supervised = supervised & is_tv
+        if cfg.supervise_heading_max_rad is not None:
+            along = jnp.cos(feats.actor_heading) >= math.cos(cfg.supervise_heading_max_rad)
+            supervised = supervised & (along | is_tv)
         terms = lanegcn_loss_terms(reg, cls, scene.future_xy, scene.future_valid, supervised, cfg)
         total = pooled_loss(terms, cfg)
         diagnostics = dict(terms)
@@ -757,6 +791,7 @@ def lanegcn_model(
         # The max-margin term leaves scores only `margin` apart: a softmax over them is not a
         # likelihood.
         calibrate_probabilities=True,
+        config=cfg,
     )
 
 
