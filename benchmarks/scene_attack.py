@@ -5,8 +5,11 @@
 
 The default rows are all of the paper's: CA, CA-SD and LaneGCN / MultiPath++ with their SD, DO
 and NH variants. A learned row comes from the newest checkpoint in `<runs>/<name>`; one with no
-checkpoint is trained first with its default budget on the embedded SUMO train split
+checkpoint is trained with its default budget on the embedded SUMO train split
 (`--train_missing`; each takes up to about half an hour on 2 cores), or skipped with `--quick`.
+The plan (which rows train, about how long) is printed first; the rows that are ready are
+evaluated first and each trained row as soon as it is trained, the tables and files rewritten
+each time.
 LaneGCN rows apply the temperature fitted for that checkpoint (`runs/<name>/calibration.json`,
 `sdwrap.calibration`); a trained run without one is resumed to fit it.
 
@@ -24,6 +27,8 @@ original and the three perturbations) and qualitative.png (predictions on it).
 
 from __future__ import annotations
 
+import dataclasses
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,7 +38,7 @@ from absl import app, flags
 from sdwrap import attack, benchmark, breakdown, console, report, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
-from sdwrap.training.data import prepared_shards
+from sdwrap.training.data import evaluation_shards, prepared_shards
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list(
@@ -54,7 +59,13 @@ flags.DEFINE_string(
     "train, val or test (sdwrap.data.splits: a source's train/ val/ test/ folders, else a hash "
     "split of its logs), or all: a source read whole, for transfer",
 )
-flags.DEFINE_integer("max_scenes", 0, "evaluate at most this many scenes (0: all)")
+flags.DEFINE_integer(
+    "max_scenes", 0,
+    "evaluate at most this many scenes (0: all): the first ones of the embedded SUMO data; of a "
+    "dataset in files or logs a sample across all of them (--sample_seed), the only scenes "
+    "preprocessed",
+)  # fmt: skip
+flags.DEFINE_integer("sample_seed", 0, "seed of the --max_scenes sample of a dataset's units")
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch (x 18 powers per attack)")
 flags.DEFINE_integer("workers", 2, "processes for the centreline search on perturbed maps")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
@@ -88,28 +99,58 @@ def _train(name: str) -> None:
     zoo.train_named(name, runs=FLAGS.runs, resume=True, progress=FLAGS.progress)
 
 
-def _rows(names: list[str], wants_sd: bool) -> list[str]:
-    """The rows to evaluate, after training what is missing (or dropping it with --quick)."""
+def _plan(names: list[str], learned_sd: bool) -> tuple[list[str], list[str]]:
+    """(rows to evaluate now, rows to train and then evaluate one by one), after printing the
+    plan and training the lane scorer when a learned SD row needs it (or dropping untrained
+    rows with --quick or --notrain_missing)."""
     missing = [n for n in names if n in zoo.PREDICTORS and not zoo.trained(n, FLAGS.runs)]
     if missing and (FLAGS.quick or not FLAGS.train_missing):
         print(f"skipping untrained rows {', '.join(missing)} (train them or drop --quick)")
-        return [n for n in names if n not in missing]
-    if FLAGS.train_missing and not FLAGS.quick:
-        plan = missing
-        if wants_sd and not zoo.trained("lane_scorer", FLAGS.runs):
-            plan = ["lane_scorer", *missing]  # the SD predictors validate with its prior
-        for name in plan:  # said before any of it starts: each run takes a while on a CPU
-            cfg = zoo.train_config(name)
-            print(
-                f"plan: train {name} first ({cfg.epochs} epochs, batch {cfg.batch_size}; about "
-                f"{zoo.estimated_train_minutes(name)} min on 2 CPU cores)"
-            )
-        if plan:
-            total = sum(zoo.estimated_train_minutes(n) for n in plan)
-            print(f"plan: about {total} min of training before the first table")
-        for name in plan:
-            _train(name)
-    return names
+        return [n for n in names if n not in missing], []
+    scorer = learned_sd and not zoo.trained("lane_scorer", FLAGS.runs)
+    plan = ["lane_scorer"] * scorer + missing  # the SD predictors validate with its prior
+    for name in plan:  # said before any of it starts: each run takes a while on a CPU
+        cfg = zoo.train_config(name)
+        print(
+            f"plan: train {name} ({cfg.epochs} epochs, batch {cfg.batch_size}; about "
+            f"{zoo.estimated_train_minutes(name)} min on 2 CPU cores)"
+        )
+    if plan:
+        total = sum(zoo.estimated_train_minutes(n) for n in plan)
+        ready = [n for n in names if n not in missing]
+        print(
+            f"plan: about {total} min of training; "
+            + (f"{', '.join(ready)} evaluated first, " if ready else "")
+            + "each trained row evaluated as soon as it is trained, the tables rewritten each time"
+        )
+    if scorer:
+        _train("lane_scorer")
+    return [n for n in names if n not in missing], missing
+
+
+def _write(results, names, seconds, pending, mix, out: Path) -> str:
+    """Print and write the tables of the rows evaluated so far (in --models order)."""
+    order = [zoo.display_name(n) for n in names]
+    results = dataclasses.replace(
+        results, variants={n: results.variants[n] for n in order if n in results.variants}
+    )
+    source, _, _ = FLAGS.data.partition(":")
+    where = f"{source} {FLAGS.split}" if source == "sumo" else FLAGS.data
+    header = (
+        f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s of evaluation "
+        f"({jax.device_count()} {jax.default_backend()} device(s)); lane prior: "
+        f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}; attacks: "
+        f"{results.convention} convention. "
+        f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
+    )
+    if pending:
+        header += f" Rows still training: {', '.join(pending)}."
+    tables = report.paper_tables(results, FLAGS.table, header)
+    tables += "\n\n" + report.category_tables(results, mix, FLAGS.mix_of)
+    print(tables)
+    report.write_results(results, tables, out)
+    print(f"\nwrote {out}/tables.md, results.csv, results.json", flush=True)
+    return tables
 
 
 def main(argv):
@@ -119,53 +160,53 @@ def main(argv):
         raise app.UsageError(
             f"--models: unknown {unknown}; choose from {zoo.BASELINES + zoo.PREDICTORS}"
         )
-    source, _, _ = FLAGS.data.partition(":")
-    data_dir = prepared_shards(FLAGS.data, FLAGS.split, progress=FLAGS.progress)
-    reader = ShardReader(data_dir)
     max_scenes = 4 if FLAGS.quick else FLAGS.max_scenes
+    data_dir = evaluation_shards(
+        FLAGS.data, FLAGS.split, max_scenes, FLAGS.sample_seed, progress=FLAGS.progress
+    )
+    reader = ShardReader(data_dir)
     scenes = min(len(reader), max_scenes) if max_scenes else len(reader)
     batch_size = min(FLAGS.batch_size, scenes)
     # Only a learned SD row makes the lane scorer worth training; CA-SD, parameter free, uses
     # its prior when one is trained and a uniform one otherwise (the tables say which).
     wants_sd = any(n.endswith("_sd") for n in FLAGS.models)
-    names = _rows(
-        FLAGS.models, any(n.endswith("_sd") and n in zoo.PREDICTORS for n in FLAGS.models)
-    )
-    entries = [zoo.entry(name, reader, FLAGS.runs) for name in names]
+    learned_sd = any(n.endswith("_sd") and n in zoo.PREDICTORS for n in FLAGS.models)
+    ready, later = _plan(FLAGS.models, learned_sd)
+    names = [n for n in FLAGS.models if n in ready or n in later]
     prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None
     variants = report.ABLATION_VARIANTS if FLAGS.table != "main" else report.MAIN_VARIANTS[:2]
-    began = time.perf_counter()
-    results = benchmark.run(
-        entries, report.first_batches(reader, scenes, batch_size), variants=variants,
-        prior=prior, workers=FLAGS.workers, progress=FLAGS.progress, total=scenes,
-        convention=FLAGS.attack_convention,
-    )  # fmt: skip
-    seconds = time.perf_counter() - began
-    where = f"{source} {FLAGS.split}" if source == "sumo" else FLAGS.data
-    header = (
-        f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s "
-        f"({jax.device_count()} {jax.default_backend()} device(s)); lane prior: "
-        f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}; attacks: "
-        f"{results.convention} convention. "
-        f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
-    )
-    tables = report.paper_tables(results, FLAGS.table, header)
     mix = None
     if FLAGS.mix_of:
         mix_dir = prepared_shards(FLAGS.mix_of, "all", progress=FLAGS.progress)
         mix = breakdown.mix_of(ShardReader(mix_dir).manifest)
-    tables += "\n\n" + report.category_tables(results, mix, FLAGS.mix_of)
-    print(tables)
     out = Path(FLAGS.output_dir)
-    report.write_results(results, tables, out)
+    results, seconds = None, 0.0
+    groups = ([ready] if ready else []) + [[n] for n in later]
+    # Rows evaluated one after another share the searches on the perturbed maps.
+    with tempfile.TemporaryDirectory(prefix="sdwrap-search-") as scratch:
+        cache = benchmark.SearchCache(scratch) if len(groups) > 1 else None
+        for i, group in enumerate(groups):
+            if group[0] in later:
+                _train(group[0])
+            entries = [zoo.entry(name, reader, FLAGS.runs) for name in group]
+            began = time.perf_counter()
+            part = benchmark.run(
+                entries, report.first_batches(reader, scenes, batch_size), variants=variants,
+                prior=prior, workers=FLAGS.workers, progress=FLAGS.progress, total=scenes,
+                convention=FLAGS.attack_convention, search_cache=cache,
+            )  # fmt: skip
+            seconds += time.perf_counter() - began
+            results = part if results is None else benchmark.merge(results, part)
+            pending = [n for g in groups[i + 1 :] for n in g]
+            _write(results, names, seconds, pending, mix, out)
     if FLAGS.figures:
         from sdwrap.figures import perturbation_figure, qualitative_figure
 
+        entries = [zoo.entry(name, reader, FLAGS.runs) for name in names]
         example = reader[0].example
         perturbation_figure(example, out / "fig3_perturbations.png", power=5)
         qualitative_figure(example, entries, prior, out / "qualitative.png", power=5)
-    print(f"\nwrote {out}/tables.md, results.csv, results.json" + (
-        ", fig3_perturbations.png, qualitative.png" if FLAGS.figures else ""))  # fmt: skip
+        print(f"wrote {out}/fig3_perturbations.png, qualitative.png")
 
 
 if __name__ == "__main__":

@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import hashlib
 import multiprocessing
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -145,6 +147,44 @@ class CentrelineSearch:
             self.pool.shutdown()
 
 
+class SearchCache:
+    """The centreline searches on perturbed maps, kept on disk by the content of the perturbed
+    scenes, so that evaluating another row on the same scenes later (the benchmark's rows one
+    by one as they finish training) skips the search, the host-side half of an attack's cost.
+    An entry's key is a digest of the whole perturbed batch and the search config, so a changed
+    scene is a miss, never a wrong answer."""
+
+    def __init__(self, directory, config: CentrelineConfig = CentrelineConfig()):
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.config = config
+        self.hits = self.misses = 0
+
+    def _path(self, scenes: Scene) -> Path:
+        h = hashlib.blake2b(repr(self.config).encode(), digest_size=16)
+        for where, leaf in jax.tree_util.tree_leaves_with_path(scenes):
+            a = np.ascontiguousarray(leaf)
+            h.update(f"{jax.tree_util.keystr(where)}{a.shape}{a.dtype}".encode())
+            h.update(a.tobytes())
+        return self.directory / f"{h.hexdigest()}.npz"
+
+    def get(self, scenes: Scene) -> Centrelines | None:
+        path = self._path(scenes)
+        if not path.exists():
+            self.misses += 1
+            return None
+        self.hits += 1
+        with np.load(path) as stored:
+            return Centrelines(**{f.name: stored[f.name] for f in dataclasses.fields(Centrelines)})
+
+    def put(self, scenes: Scene, found: Centrelines) -> None:
+        path = self._path(scenes)
+        partial = path.with_suffix(".partial.npz")
+        arrays = {f.name: np.asarray(getattr(found, f.name)) for f in dataclasses.fields(found)}
+        np.savez_compressed(partial, **arrays)
+        partial.replace(path)  # a killed run leaves no half-written entry
+
+
 def _unstack(tree, count: int) -> list:
     return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(count)]
 
@@ -220,10 +260,12 @@ def run(
     progress: bool = True,
     total: int | None = None,
     convention: str = attack.DEFAULT_CONVENTION,
+    search_cache: SearchCache | None = None,
 ) -> Results:
     """Evaluate `entries` on batches of records (`sdwrap.training.data.ModelBatch`es of
     preprocessed scenes; padding copies, `example.mask` False, are dropped), the attacks with
-    the pseudo ground truth of `convention` (`attack.CONVENTIONS`)."""
+    the pseudo ground truth of `convention` (`attack.CONVENTIONS`); the centreline searches on
+    perturbed maps are read from and written to `search_cache` when one is given."""
     config = attack.convention_config(convention)
     kinds = {a: np.int32(attack.attack_index(a)) for a in attacks}
     steps = {
@@ -258,7 +300,11 @@ def run(
             for a in attacks:
                 perturbed = perturb(scenes, kinds[a])  # leaves (B, G, ...)
                 flat = jax.tree.map(_flatten_powers, perturbed)
-                found = search(_unstack(flat, b * g))
+                found = search_cache.get(flat) if search_cache is not None else None
+                if found is None:
+                    found = search(_unstack(flat, b * g))
+                    if search_cache is not None:
+                        search_cache.put(flat, found)
                 edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
                 edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
                 power = np.tile(powers, b)
@@ -285,6 +331,29 @@ def run(
     unranked = frozenset(e.name for e in entries if not e.ranked)
     return Results(
         values, used, count, prior is not None, unranked, convention, np.concatenate(categories)
+    )
+
+
+def merge(first: Results, second: Results) -> Results:
+    """The results of two runs over the same scenes with the same settings, as one (the rows
+    of `second` after those of `first`; a row in both is taken from `second`)."""
+    for field in ("num_scenes", "lane_prior", "convention"):
+        if getattr(first, field) != getattr(second, field):
+            raise ValueError(
+                f"merge: {field} differs ({getattr(first, field)!r} vs {getattr(second, field)!r})"
+            )
+    same = (first.categories is None) == (second.categories is None) and (
+        first.categories is None or np.array_equal(first.categories, second.categories)
+    )
+    if not same:
+        raise ValueError("merge: the two results are not over the same scenes (categories differ)")
+    values = {k: v for k, v in first.values.items() if k[0] not in second.variants}
+    variants = {k: v for k, v in first.variants.items() if k not in second.variants}
+    return dataclasses.replace(
+        first,
+        values={**values, **second.values},
+        variants={**variants, **second.variants},
+        unranked=(first.unranked - set(second.variants)) | second.unranked,
     )
 
 

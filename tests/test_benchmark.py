@@ -186,3 +186,34 @@ def test_first_batches_hold_exactly_the_first_count_scenes(tiny_shards):
             for j in np.flatnonzero(np.asarray(b.example.mask))
         ]
         assert kept == list(range(count)), (count, size)
+
+
+def test_rows_evaluated_one_by_one_share_the_searches_and_merge_into_the_joint_run(
+    smooth_turn_results, tmp_path, monkeypatch
+):
+    """CA then CA-SD in two runs with a `SearchCache`: the second run searches nothing, and the
+    merged results are the joint run's, row for row; merging results of other scenes fails."""
+    joint, first = smooth_turn_results
+    cache = benchmark.SearchCache(tmp_path)
+    kwargs = dict(
+        variants=("gs", "up_all"), attacks=("smooth_turn",), workers=1, progress=False,
+        search_cache=cache,
+    )  # fmt: skip
+    ca = benchmark.run([CA], [first], **kwargs)
+    assert (cache.hits, cache.misses) == (0, 1)
+
+    def no_search(self, scenes):
+        raise AssertionError("searched again")
+
+    monkeypatch.setattr(benchmark.CentrelineSearch, "__call__", no_search)
+    ca_sd = benchmark.run([CA_SD], [first], **kwargs)
+    assert (cache.hits, cache.misses) == (1, 1)
+    merged = benchmark.merge(ca, ca_sd)
+    assert merged.variants == joint.variants and merged.unranked == joint.unranked
+    assert merged.values.keys() == joint.values.keys()
+    for key, got in merged.values.items():
+        for metric, value in got.items():
+            np.testing.assert_allclose(value, joint.values[key][metric], rtol=1e-6, err_msg=key)
+    fewer = ca_sd.restrict(np.array([True, False]))
+    with pytest.raises(ValueError, match="num_scenes"):
+        benchmark.merge(ca, fewer)
