@@ -96,7 +96,7 @@ def _train(name: str) -> None:
         f"no {name} checkpoint (or no calibration of its newest one) in "
         f"{zoo.run_dir(name, FLAGS.runs)}: training it first"
     )
-    zoo.train_named(name, runs=FLAGS.runs, resume=True, progress=FLAGS.progress)
+    zoo.train_named_in_subprocess(name, FLAGS.runs, progress=FLAGS.progress)
 
 
 def _plan(names: list[str], learned_sd: bool) -> tuple[list[str], list[str]]:

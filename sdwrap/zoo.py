@@ -204,6 +204,32 @@ def train_named(
     return out, val_reader, prior
 
 
+def _train_named_quietly(name: str, runs: str, progress: bool) -> None:
+    from sdwrap import console
+
+    console.quiet_libraries()
+    train_named(name, runs=runs, resume=True, progress=progress)
+
+
+def train_named_in_subprocess(name: str, runs: str | Path = DEFAULT_RUNS, progress: bool = True):
+    """`train_named(name, runs=runs, resume=True)` in a spawned process, so that one row's
+    training data, record cache and compiled steps are freed before the next row (a benchmark
+    that trains several rows in turn would otherwise hold them all). RuntimeError if it fails;
+    its run stays in `<runs>/<name>` and resumes next time."""
+    import multiprocessing
+
+    child = multiprocessing.get_context("spawn").Process(
+        target=_train_named_quietly, args=(name, str(runs), progress), name=f"train-{name}"
+    )
+    child.start()
+    child.join()
+    if child.exitcode != 0:
+        raise RuntimeError(
+            f"training {name} failed (exit code {child.exitcode}; its error is above); its run "
+            f"in {run_dir(name, runs)} resumes from its last checkpoint next time"
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class Restored:
     """A named predictor from its newest good checkpoint: the model, its parameters and the

@@ -47,3 +47,14 @@ def test_every_learned_row_has_a_training_time_estimate_for_the_plan():
     assert all(isinstance(m, int) and m > 0 for m in minutes.values()), minutes
     assert minutes["mpp_do"] == minutes["mpp_nh"] == minutes["mpp"]
     assert minutes["lanegcn_sd"] == zoo.TRAIN_MINUTES_2_CORES["lanegcn_sd"]
+
+
+def test_a_row_trained_in_its_own_process_reports_its_failure(tmp_path):
+    """The benchmark trains each missing row in a spawned process (its memory freed after);
+    a failure there is a RuntimeError in the parent that names the row and its run."""
+    import pytest
+
+    from sdwrap import zoo
+
+    with pytest.raises(RuntimeError, match=r"training lanegcn_xx failed \(exit code 1"):
+        zoo.train_named_in_subprocess("lanegcn_xx", tmp_path, progress=False)
