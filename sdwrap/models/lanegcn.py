@@ -145,6 +145,13 @@ CONFIGS = {
         max_agents=24,
         # The nearest pieces hold the forks: up to 2.2 extra edges per node on SUMO train scenes.
         extra_edges_per_node=3.0,
+        # Every actor supervised, in the scene's frame, gave one head to oncoming traffic: it
+        # pointed 26 m behind the TV and never won. Supervising the actors heading along the TV
+        # (same budget and seed, 500 SUMO val scenes, 2026-12-21): minADE 1.041 -> 0.969 m,
+        # minFDE 2.37 -> 2.15 m, val ORP 6.4 -> 5.5%, MIED 26.6 -> 15.8 m, MR1 67.2 -> 74.4%.
+        # Heads in each actor's frame instead (output_frame="actor") were far worse at this
+        # width: minADE 1.426 m, ORP 23.2%.
+        supervise_heading_max_rad=math.pi / 2,
     ),
     # For unit tests only.
     "tiny": LaneGCNConfig(

@@ -872,9 +872,7 @@ def multipath_model(
         wta = winner_takes_all_nll(m, normalised, valid, winner)
         return wta, {"nll": nll, "wta_nll": wta, "min_ade_m": jnp.min(ade)}
 
-    return Model(
-        name="multipath", init=init, apply=apply, loss=loss, graph_fn=no_graph, config=cfg
-    )
+    return Model(name="multipath", init=init, apply=apply, loss=loss, graph_fn=no_graph, config=cfg)
 
 
 __all__ = [
