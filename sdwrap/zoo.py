@@ -189,6 +189,8 @@ def train_named(
     TrainConfig fields), validating on the val split (`sdwrap.data.splits`, drawn by
     `split_config` for a source without split folders); SD predictors validate with the lane
     scorer's prior when it is trained. Returns (train's output, the val reader, the prior)."""
+    # Settings first: an unknown name or field fails before any data is prepared.
+    train_cfg = train_config(name, config, progress=progress, **overrides)
     splits = {"progress": progress, "max_scenarios": max_scenarios, "split_config": split_config}
     train_reader = ShardReader(prepared_shards(data, "train", **splits))
     val_reader = ShardReader(prepared_shards(data, "val", **splits))
@@ -197,7 +199,7 @@ def train_named(
         task(name, config, prior=prior),
         train_reader,
         val_reader,
-        train_config(name, config, progress=progress, **overrides),
+        train_cfg,
         workdir or run_dir(name, runs),
         resume=resume,
     )

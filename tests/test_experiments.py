@@ -51,7 +51,8 @@ def test_every_learned_row_has_a_training_time_estimate_for_the_plan():
 
 def test_a_row_trained_in_its_own_process_reports_its_failure(tmp_path):
     """The benchmark trains each missing row in a spawned process (its memory freed after);
-    a failure there is a RuntimeError in the parent that names the row and its run."""
+    a failure there is a RuntimeError in the parent that names the row and its run. (An
+    unknown name fails before any data is prepared, so this needs no dataset.)"""
     import pytest
 
     from sdwrap import zoo
