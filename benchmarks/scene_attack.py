@@ -128,7 +128,7 @@ def _plan(names: list[str], learned_sd: bool) -> tuple[list[str], list[str]]:
     return [n for n in names if n not in missing], missing
 
 
-def _write(results, names, seconds, pending, mix, out: Path) -> str:
+def _write(results, names, seconds, pending, mix, out: Path) -> None:
     """Print and write the tables of the rows evaluated so far (in --models order)."""
     order = [zoo.display_name(n) for n in names]
     results = dataclasses.replace(
@@ -150,7 +150,6 @@ def _write(results, names, seconds, pending, mix, out: Path) -> str:
     print(tables)
     report.write_results(results, tables, out)
     print(f"\nwrote {out}/tables.md, results.csv, results.json", flush=True)
-    return tables
 
 
 def main(argv):
@@ -180,7 +179,7 @@ def main(argv):
         mix_dir = prepared_shards(FLAGS.mix_of, "all", progress=FLAGS.progress)
         mix = breakdown.mix_of(ShardReader(mix_dir).manifest)
     out = Path(FLAGS.output_dir)
-    results, seconds = None, 0.0
+    results, seconds, evaluated = None, 0.0, {}
     groups = ([ready] if ready else []) + [[n] for n in later]
     # Rows evaluated one after another share the searches on the perturbed maps.
     with tempfile.TemporaryDirectory(prefix="sdwrap-search-") as scratch:
@@ -189,6 +188,7 @@ def main(argv):
             if group[0] in later:
                 _train(group[0])
             entries = [zoo.entry(name, reader, FLAGS.runs) for name in group]
+            evaluated.update(zip(group, entries, strict=True))
             began = time.perf_counter()
             part = benchmark.run(
                 entries, report.first_batches(reader, scenes, batch_size), variants=variants,
@@ -202,7 +202,7 @@ def main(argv):
     if FLAGS.figures:
         from sdwrap.figures import perturbation_figure, qualitative_figure
 
-        entries = [zoo.entry(name, reader, FLAGS.runs) for name in names]
+        entries = [evaluated[name] for name in names]  # in --models order
         example = reader[0].example
         perturbation_figure(example, out / "fig3_perturbations.png", power=5)
         qualitative_figure(example, entries, prior, out / "qualitative.png", power=5)

@@ -160,7 +160,8 @@ class SearchCache:
         self.config = config
         self.hits = self.misses = 0
 
-    def _path(self, scenes: Scene) -> Path:
+    def path(self, scenes: Scene) -> Path:
+        """The entry of a perturbed batch (hashing it once: a batch holds tens of MB)."""
         h = hashlib.blake2b(repr(self.config).encode(), digest_size=16)
         for where, leaf in jax.tree_util.tree_leaves_with_path(scenes):
             a = np.ascontiguousarray(leaf)
@@ -168,8 +169,7 @@ class SearchCache:
             h.update(a.tobytes())
         return self.directory / f"{h.hexdigest()}.npz"
 
-    def get(self, scenes: Scene) -> Centrelines | None:
-        path = self._path(scenes)
+    def get(self, path: Path) -> Centrelines | None:
         if not path.exists():
             self.misses += 1
             return None
@@ -177,8 +177,7 @@ class SearchCache:
         with np.load(path) as stored:
             return Centrelines(**{f.name: stored[f.name] for f in dataclasses.fields(Centrelines)})
 
-    def put(self, scenes: Scene, found: Centrelines) -> None:
-        path = self._path(scenes)
+    def put(self, path: Path, found: Centrelines) -> None:
         partial = path.with_suffix(".partial.npz")
         arrays = {f.name: np.asarray(getattr(found, f.name)) for f in dataclasses.fields(found)}
         np.savez_compressed(partial, **arrays)
@@ -300,11 +299,12 @@ def run(
             for a in attacks:
                 perturbed = perturb(scenes, kinds[a])  # leaves (B, G, ...)
                 flat = jax.tree.map(_flatten_powers, perturbed)
-                found = search_cache.get(flat) if search_cache is not None else None
+                cached_at = search_cache.path(flat) if search_cache is not None else None
+                found = search_cache.get(cached_at) if search_cache is not None else None
                 if found is None:
                     found = search(_unstack(flat, b * g))
                     if search_cache is not None:
-                        search_cache.put(flat, found)
+                        search_cache.put(cached_at, found)
                 edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
                 edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
                 power = np.tile(powers, b)
