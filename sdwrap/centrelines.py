@@ -56,6 +56,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -69,6 +71,10 @@ from sdwrap.scene import Scene
 _TIE_DISTANCE_M = 1e-3
 _TURN_ROUNDING_RAD = 1e-3
 _MIN_STEP_M = 1e-6
+# How much farther than `max_start_distance_m` the padded-array bound of `_LaneGraph.near_origin`
+# looks: it measures to segments that `_drop_repeats` may merge (by at most `_MIN_STEP_M` per
+# dropped point), so a piece the exact test accepts is never left out.
+_NEAR_SLACK_M = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,36 +199,77 @@ def _smooth(xy: np.ndarray, passes: int) -> np.ndarray:
 # The lane graph of one scene.
 
 
-@dataclasses.dataclass
-class _LaneGraph:
-    """Per-piece polylines (float64, repeats dropped) and validated links of one scene."""
+class _Lazy:
+    """`table[j]` computed by `make(j)` on first use: a walk reads a few dozen of a map's
+    hundreds of pieces, and a perturbed map is searched once (54 times per scene in the
+    benchmark), so building every piece up front was most of a search's time."""
 
-    polylines: list[np.ndarray | None]
-    successors: list[list[int]]
-    predecessors: list[list[int]]
+    def __init__(self, make: Callable[[int], Any]):
+        self._make, self._done = make, {}
+
+    def __getitem__(self, j: int):
+        if j not in self._done:
+            self._done[j] = self._make(j)
+        return self._done[j]
+
+
+class _LaneGraph:
+    """Per-piece polylines (float64, repeats dropped; None for a piece with fewer than two
+    distinct points) and validated links of one scene, each built when first read."""
+
+    def __init__(self, lane_xy, lane_point_mask, lane_mask, successors, predecessors):
+        self.lane_xy, self.lane_point_mask, self.lane_mask = lane_xy, lane_point_mask, lane_mask
+        self.count = lane_xy.shape[0]
+        self.polylines = _Lazy(self._polyline)
+        self.successors = _Lazy(lambda j: self._links(successors, j))
+        self.predecessors = _Lazy(lambda j: self._links(predecessors, j))
+        self._lengths = _Lazy(lambda j: float(_arc(self.polylines[j])[-1]))
 
     @classmethod
     def from_scene(cls, lane_xy, lane_point_mask, lane_mask, successors, predecessors):
-        count = lane_xy.shape[0]
-        polylines: list[np.ndarray | None] = []
-        for j in range(count):
-            poly = None
-            if lane_mask[j]:
-                pts = _drop_repeats(lane_xy[j][lane_point_mask[j]].astype(np.float64))
-                poly = pts if len(pts) >= 2 else None
-            polylines.append(poly)
+        return cls(lane_xy, lane_point_mask, lane_mask, successors, predecessors)
 
-        def links(table: np.ndarray) -> list[list[int]]:
-            out = []
-            for j in range(count):
-                row = [int(k) for k in table[j] if 0 <= k < count and polylines[int(k)] is not None]
-                out.append(list(dict.fromkeys(row)) if polylines[j] is not None else [])
-            return out
+    def _polyline(self, j: int) -> np.ndarray | None:
+        if not self.lane_mask[j]:
+            return None
+        pts = self.lane_xy[j][self.lane_point_mask[j]].astype(np.float64)
+        pts = _drop_repeats(pts) if len(pts) else pts  # a valid piece with no valid point
+        return pts if len(pts) >= 2 else None
 
-        return cls(polylines, links(successors), links(predecessors))
+    def _links(self, table: np.ndarray, j: int) -> list[int]:
+        if self.polylines[j] is None:
+            return []
+        row = [int(k) for k in table[j] if 0 <= k < self.count]
+        return list(dict.fromkeys(k for k in row if self.polylines[k] is not None))
+
+    def near_origin(self, radius: float) -> np.ndarray:
+        """Indices of the valid pieces that may pass within `radius` of the origin (a cheap,
+        generous bound over the padded arrays; the exact test is `_project_point`'s)."""
+        valid = self.lane_point_mask & self.lane_mask[:, None]
+        # The valid points of each piece first, in order, as `_polyline` chains them.
+        xy = self.lane_xy
+        if np.any(valid[:, 1:] > valid[:, :-1]):  # not prefixes (rare): compact them
+            order = np.argsort(~valid, axis=1, kind="stable")
+            valid = np.take_along_axis(valid, order, 1)
+            xy = np.take_along_axis(xy, order[..., None], 1)
+        xy = np.where(valid[..., None], xy, 0.0)
+        a, b = xy[:, :-1], xy[:, 1:]
+        ab = b - a
+        t = np.clip(
+            -np.einsum("lpi,lpi->lp", a, ab) / np.maximum(np.einsum("lpi,lpi->lp", ab, ab), 1e-18),
+            0.0,
+            1.0,
+        )
+        dist = np.linalg.norm(a + t[..., None] * ab, axis=-1)
+        # A segment between two valid points; a one-point piece (which `_polyline` rejects
+        # anyway) by its point's distance.
+        dist = np.where(valid[:, :-1] & valid[:, 1:], dist, np.inf)
+        point = np.where(valid, np.linalg.norm(xy, axis=-1), np.inf)
+        nearest = np.minimum(dist.min(1, initial=np.inf), point.min(1))
+        return np.flatnonzero(nearest <= radius + _NEAR_SLACK_M)
 
     def length(self, j: int) -> float:
-        return float(_arc(self.polylines[j])[-1])
+        return self._lengths[j]
 
     def end_yaw(self, j: int) -> float:
         poly = self.polylines[j]
@@ -243,7 +290,9 @@ def _find_start(graph: _LaneGraph, heading: float, cfg: CentrelineConfig):
     """(piece, arc length of the TV's projection) of the start piece, or None."""
     origin = np.zeros(2)
     candidates = []
-    for j, poly in enumerate(graph.polylines):
+    for j in graph.near_origin(cfg.max_start_distance_m):
+        j = int(j)
+        poly = graph.polylines[j]
         if poly is None:
             continue
         dist, arc, seg = _project_point(origin, poly)

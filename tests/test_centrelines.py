@@ -666,3 +666,38 @@ def test_av2_reader_offers_the_native_5s_plus_6s_window():
     assert scenario.tracks_valid[scenario.tv_index].all()
     scene = build_scene(scenario)
     assert scene.agent_xy.shape[1] == 50 and scene.future_xy.shape[1] == 60
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    radius=st.floats(0.5, 8.0),
+    repeats=st.booleans(),
+    holes=st.booleans(),
+)
+def test_the_start_lane_prefilter_never_drops_a_piece_the_exact_test_accepts(
+    seed, radius, repeats, holes
+):
+    """`_LaneGraph.near_origin` bounds the distance of every piece to the TV over the padded
+    arrays, before `_project_point` tests the few it keeps: a piece whose exact distance is
+    within the radius is always kept, with repeated points (merged by `_drop_repeats`) and
+    masked points inside a piece (chained across by `_polyline`) too."""
+    from sdwrap.centrelines import _LaneGraph, _project_point
+
+    rng = np.random.default_rng(seed)
+    pieces, points = 40, 11
+    xy = rng.uniform(-15, 15, (pieces, 1, 2)) + np.cumsum(rng.normal(0, 2, (pieces, points, 2)), 1)
+    if repeats:
+        xy[:, 3] = xy[:, 2] + rng.uniform(-5e-7, 5e-7, (pieces, 2))
+    point_mask = np.arange(points)[None] < rng.integers(1, points + 1, pieces)[:, None]
+    if holes:
+        point_mask &= rng.random((pieces, points)) > 0.3
+    lane_mask = rng.random(pieces) > 0.1
+    xy[~point_mask] = rng.uniform(-1e3, 1e3, (int((~point_mask).sum()), 2))  # padding: anything
+    none = np.full((pieces, 1), -1)
+    graph = _LaneGraph(xy, point_mask, lane_mask, none, none)
+    kept = set(graph.near_origin(radius).tolist())
+    for j in range(pieces):
+        poly = graph.polylines[j]
+        if poly is not None and _project_point(np.zeros(2), poly)[0] <= radius:
+            assert j in kept, (j, _project_point(np.zeros(2), poly)[0])
