@@ -1,7 +1,8 @@
 """The paper's tables on original and scene-attack-perturbed scenes.
 
     python benchmarks/scene_attack.py [--models=ca,ca_sd,lanegcn,...] [--table=main|ablation|all]
-        [--data=sumo:] [--split=val] [--max_scenes=N] [--quick] [--output_dir=DIR]
+        [--data=sumo:] [--split=val] [--max_scenes=N] [--config=small|reproduce] [--quick]
+        [--output_dir=DIR]
 
 The default rows are all of the paper's: CA, CA-SD and LaneGCN / MultiPath++ with their SD, DO
 and NH variants. A learned row comes from the newest checkpoint in `<runs>/<name>`; one with no
@@ -69,6 +70,11 @@ flags.DEFINE_integer("sample_seed", 0, "seed of the --max_scenes sample of a dat
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch (x 18 powers per attack)")
 flags.DEFINE_integer("workers", 2, "processes for the centreline search on perturbed maps")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
+flags.DEFINE_enum(
+    "config", "small", [c for c in zoo.CONFIGS if c != "paper"],
+    "the learned rows' budget: small (the default, <= 30 min a row on 2 CPU cores; <runs>/<name>) "
+    "or reproduce (up to an hour a row; <runs>/reproduce/<name>)",
+)  # fmt: skip
 flags.DEFINE_bool(
     "train_missing", True, "train the lane scorer and any requested model that has no checkpoint"
 )
@@ -94,29 +100,32 @@ flags.DEFINE_bool("progress", True, "progress bars")
 def _train(name: str) -> None:
     print(
         f"no {name} checkpoint (or no calibration of its newest one) in "
-        f"{zoo.run_dir(name, FLAGS.runs)}: training it first"
+        f"{zoo.run_dir(name, FLAGS.runs, FLAGS.config)}: training it first"
     )
-    zoo.train_named_in_subprocess(name, FLAGS.runs, progress=FLAGS.progress)
+    zoo.train_named_in_subprocess(name, FLAGS.runs, FLAGS.progress, FLAGS.config)
 
 
 def _plan(names: list[str], learned_sd: bool) -> tuple[list[str], list[str]]:
     """(rows to evaluate now, rows to train and then evaluate one by one), after printing the
     plan and training the lane scorer when a learned SD row needs it (or dropping untrained
     rows with --quick or --notrain_missing)."""
-    missing = [n for n in names if n in zoo.PREDICTORS and not zoo.trained(n, FLAGS.runs)]
+    missing = [
+        n for n in names if n in zoo.PREDICTORS and not zoo.trained(n, FLAGS.runs, FLAGS.config)
+    ]
     if missing and (FLAGS.quick or not FLAGS.train_missing):
         print(f"skipping untrained rows {', '.join(missing)} (train them or drop --quick)")
         return [n for n in names if n not in missing], []
-    scorer = learned_sd and not zoo.trained("lane_scorer", FLAGS.runs)
+    scorer = learned_sd and not zoo.trained("lane_scorer", FLAGS.runs, FLAGS.config)
     plan = ["lane_scorer"] * scorer + missing  # the SD predictors validate with its prior
     for name in plan:  # said before any of it starts: each run takes a while on a CPU
-        cfg = zoo.train_config(name)
+        cfg = zoo.train_config(name, FLAGS.config)
         print(
-            f"plan: train {name} ({cfg.epochs} epochs, batch {cfg.batch_size}; about "
-            f"{zoo.estimated_train_minutes(name)} min on 2 CPU cores)"
+            f"plan: train {name} ({FLAGS.config} budget: {cfg.epochs} epochs, batch "
+            f"{cfg.batch_size}; about {zoo.estimated_train_minutes(name, FLAGS.config)} min on 2 "
+            "CPU cores)"
         )
     if plan:
-        total = sum(zoo.estimated_train_minutes(n) for n in plan)
+        total = sum(zoo.estimated_train_minutes(n, FLAGS.config) for n in plan)
         ready = [n for n in names if n not in missing]
         print(
             f"plan: about {total} min of training; "
@@ -138,7 +147,8 @@ def _write(results, names, seconds, pending, mix, out: Path) -> None:
     where = f"{source} {FLAGS.split}" if source == "sumo" else FLAGS.data
     header = (
         f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s of evaluation "
-        f"({jax.device_count()} {jax.default_backend()} device(s)); lane prior: "
+        f"({jax.device_count()} {jax.default_backend()} device(s)); learned rows: "
+        f"{FLAGS.config} budget; lane prior: "
         f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}; attacks: "
         f"{results.convention} convention. "
         f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
@@ -172,7 +182,7 @@ def main(argv):
     learned_sd = any(n.endswith("_sd") and n in zoo.PREDICTORS for n in FLAGS.models)
     ready, later = _plan(FLAGS.models, learned_sd)
     names = [n for n in FLAGS.models if n in ready or n in later]
-    prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None
+    prior = zoo.lane_scorer_prior(reader, FLAGS.runs, FLAGS.config) if wants_sd else None
     variants = report.ABLATION_VARIANTS if FLAGS.table != "main" else report.MAIN_VARIANTS[:2]
     mix = None
     if FLAGS.mix_of:
@@ -187,7 +197,7 @@ def main(argv):
         for i, group in enumerate(groups):
             if group[0] in later:
                 _train(group[0])
-            entries = [zoo.entry(name, reader, FLAGS.runs) for name in group]
+            entries = [zoo.entry(name, reader, FLAGS.runs, FLAGS.config) for name in group]
             evaluated.update(zip(group, entries, strict=True))
             began = time.perf_counter()
             part = benchmark.run(

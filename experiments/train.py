@@ -9,7 +9,8 @@ evaluated on --split. Learned models (lane_scorer; lanegcn and mpp with the _sd,
 variants) train on the train split of --data and validate on its val split (a source's train/
 and val/ folders, else a hash split of its logs by --val_fraction: `sdwrap.data.splits`;
 preprocessed into cached shards on first use) with their default budgets
-(`sdwrap.zoo.TRAIN_CONFIGS`, or the paper's schedule with --config=paper), validate after every
+(`sdwrap.zoo.TRAIN_CONFIGS`; the hour-long budget with --config=reproduce, the paper's schedule
+with --config=paper), validate after every
 epoch, checkpoint to --workdir, continue an interrupted
 run with --resume, and end with a short report on original and perturbed val scenes.
 """
@@ -39,7 +40,12 @@ flags.DEFINE_enum(
     BASELINES + zoo.LEARNED,
     "which model to train or evaluate",
 )
-flags.DEFINE_enum("config", "small", ["small", "paper"], "model size and training schedule")
+flags.DEFINE_enum(
+    "config", "small", list(zoo.CONFIGS),
+    "model size and training budget: small (the CPU default, <= 30 min), reproduce (the small "
+    "model for up to an hour, the benchmark's --config=reproduce rows; runs/reproduce/<model>), "
+    "paper (the paper's model and schedule, for accelerators; runs/paper/<model>)",
+)  # fmt: skip
 flags.DEFINE_string(
     "data",
     "sumo:",
@@ -103,7 +109,7 @@ def train_learned(name: str) -> dict[str, float]:
     for field in ("epochs", "batch_size", "learning_rate", "max_steps", "eval_every"):
         if getattr(FLAGS, field):
             overrides[field] = getattr(FLAGS, field)
-    workdir = FLAGS.workdir or zoo.run_dir(name)
+    workdir = FLAGS.workdir or zoo.run_dir(name, config=FLAGS.config)
     out, val_reader, prior = zoo.train_named(
         name,
         data=FLAGS.data,
@@ -125,7 +131,7 @@ def perturbed_report(name: str, workdir, reader: ShardReader, prior) -> None:
     """The report on the first `--report_scenes` val scenes, beside the Cartesian counterpart if
     that is trained, else beside CA."""
     family, _, _ = zoo.parse_model_name(name)
-    rivals = [family] if name != family and zoo.trained(family) else ["ca"]
+    rivals = [family] if name != family and zoo.trained(family, config=FLAGS.config) else ["ca"]
     entries = [zoo.entry(name, reader, config=FLAGS.config, workdir=workdir)]
     entries += [zoo.entry(r, reader, config=FLAGS.config) for r in rivals]
     print(report.perturbed_report(entries, reader, prior, FLAGS.report_scenes,

@@ -60,13 +60,38 @@ TRAIN_MINUTES_2_CORES = {
 }  # fmt: skip
 
 
-def estimated_train_minutes(name: str) -> int:
-    """About how long `train_named(name)` takes at its default budget on 2 CPU cores."""
-    if name in TRAIN_MINUTES_2_CORES:
-        return TRAIN_MINUTES_2_CORES[name]
+def estimated_train_minutes(name: str, config: str = "small") -> int:
+    """About how long `train_named(name, config=config)` takes on 2 CPU cores."""
+    table = REPRODUCE_MINUTES_2_CORES if config == "reproduce" else TRAIN_MINUTES_2_CORES
+    if name in table:
+        return table[name]
     family, frame, _ = parse_model_name(name)
-    return TRAIN_MINUTES_2_CORES[family + ("_sd" if frame == "sd" else "")]
+    return table[family + ("_sd" if frame == "sd" else "")]
 
+
+def _family(name: str) -> str:
+    """'lanegcn_sd' -> 'lanegcn'; the lane scorer is its own."""
+    return name.split("_")[0] if name != "lane_scorer" else name
+
+
+# The `reproduce` budget: the `small` models trained for up to an hour each on 2 CPU cores, for
+# the benchmark's learned rows (`--config=reproduce`); the lr drops as in the small budget, at
+# about three quarters of the run.
+REPRODUCE_TRAIN_CONFIGS = {
+    "lane_scorer": TRAIN_CONFIGS["lane_scorer"],
+    "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=10, lr_boundaries=(8,)),
+    "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=28, lr_boundaries=(21,)),
+}
+# Estimated from the small budget's measured minutes, in proportion to the epochs (a training
+# epoch and its validation cost the same in both).
+REPRODUCE_MINUTES_2_CORES = {
+    name: round(
+        minutes
+        * REPRODUCE_TRAIN_CONFIGS[_family(name)].epochs
+        / TRAIN_CONFIGS[_family(name)].epochs
+    )
+    for name, minutes in TRAIN_MINUTES_2_CORES.items()
+}
 
 # The paper: LaneGCN 36 epochs, batch 32, lr 1e-3 then 1e-4 from epoch 32; MultiPath++ 100
 # epochs, batch 128, lr 1e-4 halved every 20 epochs.
@@ -79,6 +104,12 @@ PAPER_TRAIN_CONFIGS = {
         epochs=100, batch_size=128, learning_rate=1e-4, lr_boundaries=(20, 40, 60, 80),
         lr_factors=(0.5, 0.25, 0.125, 0.0625), grad_clip=0.4, checkpoint_every=1000,
     ),
+}  # fmt: skip
+# --config: the model size and the training budget it names.
+CONFIGS = ("small", "reproduce", "paper")
+MODEL_SIZES = {"small": "small", "reproduce": "small", "paper": "paper"}
+TRAIN_TABLES = {
+    "small": TRAIN_CONFIGS, "reproduce": REPRODUCE_TRAIN_CONFIGS, "paper": PAPER_TRAIN_CONFIGS,
 }  # fmt: skip
 DISPLAY = {
     "ca": "CA",
@@ -105,7 +136,15 @@ def display_name(name: str) -> str:
     return DISPLAY[family] + name[len(family) :].replace("_", "-").upper()
 
 
+def _check_config(config: str) -> None:
+    if config not in CONFIGS:
+        raise ValueError(f"unknown config {config!r}; available: {', '.join(CONFIGS)}")
+
+
 def model(family: str, config: str = "small") -> Model:
+    """The named family's model at the size of `config` (`MODEL_SIZES`)."""
+    _check_config(config)
+    config = MODEL_SIZES[config]
     if family == "lanegcn":
         from sdwrap.models.lanegcn import lanegcn_model
 
@@ -117,13 +156,19 @@ def model(family: str, config: str = "small") -> Model:
     raise ValueError(f"unknown model family {family!r}")
 
 
-def run_dir(name: str, runs: str | Path = DEFAULT_RUNS) -> Path:
-    return Path(runs) / name
+def run_dir(name: str, runs: str | Path = DEFAULT_RUNS, config: str = "small") -> Path:
+    """`<runs>/<name>` for the small budget, `<runs>/<config>/<name>` for the others, so that
+    the budgets' runs never resume into each other."""
+    _check_config(config)
+    if config == "small" or (name == "lane_scorer" and config == "reproduce"):
+        return Path(runs) / name  # the lane scorer's budget is the same in both: one run
+    return Path(runs) / config / name
 
 
 def train_config(name: str, config: str = "small", **overrides) -> TrainConfig:
+    _check_config(config)
     key = name if name == "lane_scorer" else parse_model_name(name)[0]
-    table = PAPER_TRAIN_CONFIGS if config == "paper" else TRAIN_CONFIGS
+    table = TRAIN_TABLES[config]
     if key not in table:
         raise ValueError(f"no {config} training config for {name!r}")
     return dataclasses.replace(table[key], **overrides)
@@ -143,10 +188,10 @@ def calibrates(name: str) -> bool:
     return name in PREDICTORS and model(parse_model_name(name)[0]).calibrate_probabilities
 
 
-def trained(name: str, runs: str | Path = DEFAULT_RUNS) -> bool:
+def trained(name: str, runs: str | Path = DEFAULT_RUNS, config: str = "small") -> bool:
     """A checkpoint exists (and, for a calibrated model, the newest one has its temperature;
     `train_named(..., resume=True)` fits a missing one)."""
-    directory = run_dir(name, runs) / "checkpoints"
+    directory = run_dir(name, runs, config) / "checkpoints"
     if not directory.exists():
         return False
     if not calibrates(name):
@@ -156,16 +201,18 @@ def trained(name: str, runs: str | Path = DEFAULT_RUNS) -> bool:
         steps = checkpoints.steps()
     finally:
         checkpoints.close()
-    return bool(steps) and load_calibration(run_dir(name, runs), max(steps)) is not None
+    return bool(steps) and load_calibration(run_dir(name, runs, config), max(steps)) is not None
 
 
-def lane_scorer_prior(reader: ShardReader, runs: str | Path = DEFAULT_RUNS) -> Prior | None:
+def lane_scorer_prior(
+    reader: ShardReader, runs: str | Path = DEFAULT_RUNS, config: str = "small"
+) -> Prior | None:
     """p(C) from the lane scorer's newest good checkpoint; None if it has not been trained."""
-    if not trained("lane_scorer", runs):
+    if not trained("lane_scorer", runs, config):
         return None
     task_, model = lane_scorer_task()
     params = restore_params(
-        task_, reader, run_dir("lane_scorer", runs), train_config("lane_scorer")
+        task_, reader, run_dir("lane_scorer", runs, config), train_config("lane_scorer", config)
     )
     if params is None:
         return None
@@ -194,41 +241,45 @@ def train_named(
     splits = {"progress": progress, "max_scenarios": max_scenarios, "split_config": split_config}
     train_reader = ShardReader(prepared_shards(data, "train", **splits))
     val_reader = ShardReader(prepared_shards(data, "val", **splits))
-    prior = None if name == "lane_scorer" else lane_scorer_prior(val_reader, runs)
+    prior = None if name == "lane_scorer" else lane_scorer_prior(val_reader, runs, config)
     out = train(
         task(name, config, prior=prior),
         train_reader,
         val_reader,
         train_cfg,
-        workdir or run_dir(name, runs),
+        workdir or run_dir(name, runs, config),
         resume=resume,
     )
     return out, val_reader, prior
 
 
-def _train_named_quietly(name: str, runs: str, progress: bool) -> None:
+def _train_named_quietly(name: str, runs: str, config: str, progress: bool) -> None:
     from sdwrap import console
 
     console.quiet_libraries()
-    train_named(name, runs=runs, resume=True, progress=progress)
+    train_named(name, runs=runs, config=config, resume=True, progress=progress)
 
 
-def train_named_in_subprocess(name: str, runs: str | Path = DEFAULT_RUNS, progress: bool = True):
-    """`train_named(name, runs=runs, resume=True)` in a spawned process, so that one row's
-    training data, record cache and compiled steps are freed before the next row (a benchmark
-    that trains several rows in turn would otherwise hold them all). RuntimeError if it fails;
-    its run stays in `<runs>/<name>` and resumes next time."""
+def train_named_in_subprocess(
+    name: str, runs: str | Path = DEFAULT_RUNS, progress: bool = True, config: str = "small"
+):
+    """`train_named(name, runs=runs, config=config, resume=True)` in a spawned process, so
+    that one row's training data, record cache and compiled steps are freed before the next row
+    (a benchmark that trains several rows in turn would otherwise hold them all). RuntimeError
+    if it fails; its run stays in `run_dir(name, runs, config)` and resumes next time."""
     import multiprocessing
 
     child = multiprocessing.get_context("spawn").Process(
-        target=_train_named_quietly, args=(name, str(runs), progress), name=f"train-{name}"
+        target=_train_named_quietly,
+        args=(name, str(runs), config, progress),
+        name=f"train-{name}",
     )
     child.start()
     child.join()
     if child.exitcode != 0:
         raise RuntimeError(
             f"training {name} failed (exit code {child.exitcode}; its error is above); its run "
-            f"in {run_dir(name, runs)} resumes from its last checkpoint next time"
+            f"in {run_dir(name, runs, config)} resumes from its last checkpoint next time"
         )
 
 
@@ -265,7 +316,7 @@ def restored(
     `<runs>/<name>`); FileNotFoundError without a checkpoint or its calibration."""
     family, frame, history = parse_model_name(name)
     net = model(family, config)
-    workdir = Path(workdir) if workdir else run_dir(name, runs)
+    workdir = Path(workdir) if workdir else run_dir(name, runs, config)
     found = restore_run(task(name, config), reader, workdir, train_config(name, config))
     if found is None:
         raise FileNotFoundError(f"{name} has no checkpoint in {workdir}; train it")

@@ -59,3 +59,26 @@ def test_a_row_trained_in_its_own_process_reports_its_failure(tmp_path):
 
     with pytest.raises(RuntimeError, match=r"training lanegcn_xx failed \(exit code 1"):
         zoo.train_named_in_subprocess("lanegcn_xx", tmp_path, progress=False)
+
+
+def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(tmp_path):
+    """--config=reproduce: the same small models (so a small checkpoint's settings match), a
+    longer schedule with its lr drop, estimated at most an hour a row, in <runs>/reproduce/."""
+    import pytest
+
+    from sdwrap import zoo
+
+    for family in zoo.FAMILIES:
+        small, longer = zoo.train_config(family), zoo.train_config(family, "reproduce")
+        assert longer.epochs > small.epochs and longer.batch_size == small.batch_size
+        assert 0 < longer.lr_boundaries[0] < longer.epochs
+        assert zoo.model(family, "reproduce").config == zoo.model(family, "small").config
+        assert zoo.run_dir(family, tmp_path, "reproduce") == tmp_path / "reproduce" / family
+    assert zoo.run_dir("mpp", tmp_path) == tmp_path / "mpp"
+    # The lane scorer's budget is the same in both, so they share its run.
+    assert zoo.run_dir("lane_scorer", tmp_path, "reproduce") == tmp_path / "lane_scorer"
+    minutes = {n: zoo.estimated_train_minutes(n, "reproduce") for n in zoo.LEARNED}
+    assert all(0 < m <= 60 for m in minutes.values()), minutes
+    assert minutes["lanegcn"] > zoo.estimated_train_minutes("lanegcn")
+    with pytest.raises(ValueError, match="unknown config 'huge'; available: small, reproduce"):
+        zoo.train_config("mpp", "huge")
