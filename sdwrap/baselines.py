@@ -24,6 +24,23 @@ def ca(scene: Scene) -> Prediction:
     return constant_acceleration(scene)
 
 
+_AGENT_FIELDS = ("agent_xy", "agent_valid", "agent_heading", "agent_velocity", "agent_type",
+                 "agent_mask", "future_xy", "future_valid")  # fmt: skip
+_LANE_FIELDS = ("lane_xy", "lane_point_mask", "lane_mask", "lane_orientation", "lane_successors",
+                "lane_predecessors", "lane_left", "lane_right")  # fmt: skip
+
+
+def tv_view(scene: Scene) -> Scene:
+    """The part of a scene that CA reads: the TV alone, one masked lane piece and one masked
+    drivable edge (CA never reads the map). The wrapper transforms what it is handed into every
+    centreline's frame, so CA-SD handed this view transforms 20 points, not the whole scene
+    (about 4x less work on the benchmark's perturbed scenes, the same prediction)."""
+    cut = {f: getattr(scene, f)[:1] for f in (*_AGENT_FIELDS, *_LANE_FIELDS, "drivable_edges")}
+    cut["lane_mask"] = cut["lane_mask"] & False
+    cut["drivable_edge_mask"] = scene.drivable_edge_mask[:1] & False
+    return scene.replace(**cut)
+
+
 def ca_in_frame(scene: Scene) -> Prediction:
     """CA-SD's model for one frame: the six accelerations along the frame's x axis, which in a
     centreline's Frenet frame is the centreline (the lateral offset d is kept)."""
@@ -40,5 +57,5 @@ def constant_acceleration_sd(
     share the probability uniformly.
     """
     return predict_along_centrelines(
-        ca_in_frame, scene, centrelines_xy, centrelines_point_mask, centrelines_mask
+        ca_in_frame, tv_view(scene), centrelines_xy, centrelines_point_mask, centrelines_mask
     )

@@ -59,13 +59,17 @@ class Entry:
     scene's graph serves its perturbed versions: a shear keeps the lane topology);
     ranked: whether its mode probabilities rank its modes. CA's six modes weigh the same, so its
     "most probable mode" is a tie-break, and the top-1 metrics (MR1, SOR, HOR) are not reported
-    for it (the paper prints no MR1 for CA)."""
+    for it (the paper prints no MR1 for CA);
+    view: the part of a scene the model reads (None: all of it), cut before the Frenet
+    transform so that the wrapper transforms only that (CA's `baselines.tv_view`); the metrics
+    always see the whole scene."""
 
     name: str
     predict: Callable[[Scene, Any], Prediction]
     wrapped: bool
     graph_fn: Callable = no_graph
     ranked: bool = True
+    view: Callable[[Scene], Scene] | None = None
 
 
 Prior = Callable[[Scene, Centrelines], jax.Array]
@@ -73,10 +77,11 @@ Prior = Callable[[Scene, Centrelines], jax.Array]
 
 def predictions(entry: Entry, variants, prior: Prior | None, scene, lines, graph):
     """{variant: Prediction} of one entry on one scene."""
+    seen = scene if entry.view is None else entry.view(scene)
     if not entry.wrapped:
-        return {UNWRAPPED: entry.predict(scene, graph)}
+        return {UNWRAPPED: entry.predict(seen, graph)}
     c = wrap_predict(
-        lambda s: entry.predict(s, graph), scene, lines.xy, lines.point_mask, lines.mask
+        lambda s: entry.predict(s, graph), seen, lines.xy, lines.point_mask, lines.mask
     )
     p_c = None if prior is None else prior(scene, lines)
     star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])

@@ -342,10 +342,13 @@ def entry(
     """The benchmark `Entry` of a named model (learned ones from the newest checkpoint in
     `workdir`, by default `<runs>/<name>`)."""
     if name == "ca":
-        return Entry(DISPLAY[name], lambda scene, graph: baselines.ca(scene), False, ranked=False)
+        return Entry(
+            DISPLAY[name], lambda scene, graph: baselines.ca(scene), False, ranked=False,
+            view=baselines.tv_view,
+        )  # fmt: skip
     if name == "ca_sd":
         return Entry(
             DISPLAY[name], lambda scene, graph: baselines.ca_in_frame(scene),
-            True, ranked=False,
+            True, ranked=False, view=baselines.tv_view,
         )  # fmt: skip
     return restored(name, reader, runs, config, workdir).entry()

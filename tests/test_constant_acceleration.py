@@ -1,5 +1,6 @@
 """CA and CA-SD baselines: kinematics, the Prediction contract, and staying on a curved road."""
 
+import dataclasses
 import math
 
 import jax
@@ -139,3 +140,35 @@ def test_ca_sd_follows_the_centreline_with_its_lateral_offset_kept():
 
     d = jax.vmap(lambda t: to_frenet(t, lines.xy[0], lines.point_mask[0]))(jnp.asarray(kept))
     np.testing.assert_allclose(d[..., 1], 1.0, atol=0.15)
+
+
+def test_the_tv_view_is_all_ca_reads_so_its_predictions_are_the_same():
+    """CA-SD runs on `tv_view(scene)`, the TV alone (the wrapper then transforms 20 points per
+    centreline, not the map): CA and CA-SD give the same trajectories as on the whole scene, on
+    a scene with other agents and a fork."""
+    from sdwrap.baselines import ca, ca_in_frame, tv_view
+    from sdwrap.wrapper import predict_along_centrelines
+
+    approach = line((-60, 0), (10, 0))
+    left = arc((10, 0), 0.0, 40.0, 0.8)
+    lanes = graph(
+        approach=(approach, ("left", "ahead")),
+        left=(np.concatenate([left, then_straight(left, 90)[1:]]), ()),
+        ahead=(line((10, 0), (150, 0)), ()),
+    )
+    one = scenario(lanes, drivable=lane_area(lanes))
+    oncoming = np.stack([np.linspace(60, 30, one.tracks_xy.shape[1]), np.full(50, 3.5)], -1)
+    two = dataclasses.replace(
+        one, tracks_xy=np.concatenate([one.tracks_xy, oncoming[None]]),
+        tracks_valid=np.ones((2, 50), bool), agent_types=np.repeat(one.agent_types, 2),
+    )  # fmt: skip
+    scene = to_device(build_scene(two))
+    assert int(np.sum(scene.agent_mask)) == 2
+    view = tv_view(scene)
+    assert view.agent_xy.shape[0] == 1 and not np.any(view.lane_mask)
+    found = find_centrelines(scene)
+    whole = jax.jit(lambda s: predict_along_centrelines(ca_in_frame, s, found.xy,
+                                                        found.point_mask, found.mask))  # fmt: skip
+    for a, b in ((ca(scene), ca(view)), (whole(scene), whole(view))):
+        np.testing.assert_array_equal(np.asarray(a.trajectories), np.asarray(b.trajectories))
+        np.testing.assert_array_equal(np.asarray(a.probabilities), np.asarray(b.probabilities))
