@@ -292,7 +292,7 @@ def run(
         for batch in records:
             keep = np.asarray(batch.example.mask)
             b = keep.size
-            scenes, lines = batch.example.scene, batch.example.centrelines
+            scenes, lines = batch.example.scene, fewest_centrelines(batch.example.centrelines)
             graphs = {e.name: batch_graphs(e, scenes, b) for e in entries}
             for e in entries:
                 original, _ = steps[e.name]
@@ -310,6 +310,7 @@ def run(
                     found = search(_unstack(flat, b * g))
                     if search_cache is not None:
                         search_cache.put(cached_at, found)
+                found = fewest_centrelines(found)
                 edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
                 edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
                 power = np.tile(powers, b)
@@ -359,6 +360,26 @@ def merge(first: Results, second: Results) -> Results:
         values={**values, **second.values},
         variants={**variants, **second.variants},
         unranked=(first.unranked - set(second.variants)) | second.unranked,
+    )
+
+
+def fewest_centrelines(lines: Centrelines) -> Centrelines:
+    """A batch's centrelines (B, N, ...) cut to the fewest slots, a power of two, that hold
+    every scene's valid ones. A padded slot yields only masked candidates, which no metric and
+    no aggregation counts, so the tables are the same, while an SD row runs its model and the
+    off-road tests of its N * K candidates on fewer slots (the embedded val split has 1-5 valid
+    centrelines of N = 8; the powers of two keep the compiled shapes to four)."""
+    mask = np.asarray(lines.mask)
+    slots = mask.shape[-1]
+    need = max(1, int(mask.sum(-1).max(initial=0)))
+    keep = min(slots, 1 << (need - 1).bit_length())
+    if keep == slots:
+        return lines
+    return lines.replace(
+        xy=np.asarray(lines.xy)[:, :keep],
+        point_mask=np.asarray(lines.point_mask)[:, :keep],
+        mask=mask[:, :keep],
+        lane_pieces=np.asarray(lines.lane_pieces)[:, :keep],
     )
 
 

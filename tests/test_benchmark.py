@@ -217,3 +217,27 @@ def test_rows_evaluated_one_by_one_share_the_searches_and_merge_into_the_joint_r
     fewer = ca_sd.restrict(np.array([True, False]))
     with pytest.raises(ValueError, match="num_scenes"):
         benchmark.merge(ca, fewer)
+
+
+def test_cutting_the_padded_centreline_slots_changes_no_number(smooth_turn_results, monkeypatch):
+    """`fewest_centrelines` runs an SD row on as many centreline slots as the batch needs (a
+    power of two) instead of N = 8: every variant's every metric, original and perturbed, is the
+    same as with all eight slots (to float32 rounding: a sum over more zeros may round
+    differently)."""
+    _, first = smooth_turn_results
+    lines = first.example.centrelines
+    cut = benchmark.fewest_centrelines(lines)
+    need = int(np.asarray(lines.mask).sum(-1).max())
+    assert need < cut.mask.shape[-1] * 2 and cut.mask.shape[-1] < lines.mask.shape[-1]
+    np.testing.assert_array_equal(cut.xy, np.asarray(lines.xy)[:, : cut.mask.shape[-1]])
+    variants = ("gs", "up_all", "km")  # km: the one whose arithmetic sees candidate slots
+    kwargs = dict(variants=variants, attacks=("smooth_turn",), workers=1, progress=False)
+    fewer = benchmark.run([CA_SD], [first], **kwargs)
+    monkeypatch.setattr(benchmark, "fewest_centrelines", lambda lines: lines)
+    every = benchmark.run([CA_SD], [first], **kwargs)
+    assert fewer.values.keys() == every.values.keys()
+    for key, got in fewer.values.items():
+        for metric, value in got.items():  # to float32 rounding of sums over other lengths
+            np.testing.assert_allclose(
+                value, every.values[key][metric], rtol=1e-5, atol=1e-5, err_msg=(key, metric)
+            )
