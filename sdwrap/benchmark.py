@@ -125,12 +125,14 @@ def make_attack_step(
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, 0, 0, 0)))
 
 
-def _find(scene: Scene, config: CentrelineConfig) -> Centrelines:
-    return find_centrelines(scene, config)
+def _find_all(scenes: Sequence[Scene], config: CentrelineConfig) -> list[Centrelines]:
+    return [find_centrelines(s, config) for s in scenes]
 
 
 class CentrelineSearch:
-    """`find_centrelines` over many scenes, in worker processes (spawned: no forked JAX)."""
+    """`find_centrelines` over many scenes, in worker processes (spawned: no forked JAX).
+    `submit` starts a search and returns at once, so the host searches the next perturbed
+    batch while the jitted steps evaluate this one."""
 
     def __init__(self, workers: int, config: CentrelineConfig = CentrelineConfig()):
         self.config = config
@@ -139,13 +141,19 @@ class CentrelineSearch:
             context = multiprocessing.get_context("spawn")
             self.pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=context)
 
-    def __call__(self, scenes: Sequence[Scene]) -> Centrelines:
+    def submit(self, scenes: Sequence[Scene]) -> Callable[[], Centrelines]:
+        """Start the search; the returned function waits for it and stacks the results."""
         if self.pool is None:
-            found = [_find(s, self.config) for s in scenes]
-        else:
-            chunk = max(1, len(scenes) // 8)
-            found = list(self.pool.map(_find, scenes, [self.config] * len(scenes), chunksize=chunk))
-        return jax.tree.map(lambda *x: np.stack(x), *found)
+            return lambda: _stack(_find_all(scenes, self.config))
+        chunk = max(1, len(scenes) // 8)
+        parts = [
+            self.pool.submit(_find_all, scenes[i : i + chunk], self.config)
+            for i in range(0, len(scenes), chunk)
+        ]
+        return lambda: _stack([c for part in parts for c in part.result()])
+
+    def __call__(self, scenes: Sequence[Scene]) -> Centrelines:
+        return self.submit(scenes)()
 
     def close(self) -> None:
         if self.pool is not None:
@@ -187,6 +195,10 @@ class SearchCache:
         arrays = {f.name: np.asarray(getattr(found, f.name)) for f in dataclasses.fields(found)}
         np.savez_compressed(partial, **arrays)
         partial.replace(path)  # a killed run leaves no half-written entry
+
+
+def _stack(found: list[Centrelines]) -> Centrelines:
+    return jax.tree.map(lambda *x: np.stack(x), *found)
 
 
 def _unstack(tree, count: int) -> list:
@@ -288,6 +300,26 @@ def run(
     categories = []
     count = 0
     bar = tqdm(total=total, desc="scene attack", unit="scene", disable=not progress)
+
+    def evaluate_attack(a, scenes, keep, graphs, flat, found, searched, cached_at) -> None:
+        if found is None:
+            found = searched()
+            if search_cache is not None:
+                search_cache.put(cached_at, found)
+        found = fewest_centrelines(found)
+        b = keep.size
+        edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
+        edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
+        power = np.tile(powers, b)
+        for e in entries:
+            graph = jax.tree.map(lambda x: np.repeat(x, g, axis=0), graphs[e.name])
+            out = steps[e.name][1](flat, found, graph, kinds[a], power, edges, edge_mask)
+            for v, m in out.items():
+                rows.setdefault((e.name, v, a), []).append(
+                    {k: np.asarray(x).reshape(b, g)[keep] for k, x in m.items()}
+                )
+
+    pending = None
     try:
         for batch in records:
             keep = np.asarray(batch.example.mask)
@@ -306,24 +338,15 @@ def run(
                 flat = jax.tree.map(_flatten_powers, perturbed)
                 cached_at = search_cache.path(flat) if search_cache is not None else None
                 found = search_cache.get(cached_at) if search_cache is not None else None
-                if found is None:
-                    found = search(_unstack(flat, b * g))
-                    if search_cache is not None:
-                        search_cache.put(cached_at, found)
-                found = fewest_centrelines(found)
-                edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
-                edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
-                power = np.tile(powers, b)
-                for e in entries:
-                    graph = jax.tree.map(lambda x: np.repeat(x, g, axis=0), graphs[e.name])
-                    out = steps[e.name][1](flat, found, graph, kinds[a], power, edges, edge_mask)
-                    for v, m in out.items():
-                        rows.setdefault((e.name, v, a), []).append(
-                            {k: np.asarray(x).reshape(b, g)[keep] for k, x in m.items()}
-                        )
+                searched = None if found is not None else search.submit(_unstack(flat, b * g))
+                if pending is not None:  # evaluated while the workers search this attack
+                    evaluate_attack(*pending)
+                pending = (a, scenes, keep, graphs, flat, found, searched, cached_at)
             categories.append(np.asarray(batch.example.category, np.int32)[keep])
             count += int(keep.sum())
             bar.update(int(keep.sum()))
+        if pending is not None:
+            evaluate_attack(*pending)
     finally:
         bar.close()
         search.close()

@@ -205,7 +205,7 @@ def test_rows_evaluated_one_by_one_share_the_searches_and_merge_into_the_joint_r
     def no_search(self, scenes):
         raise AssertionError("searched again")
 
-    monkeypatch.setattr(benchmark.CentrelineSearch, "__call__", no_search)
+    monkeypatch.setattr(benchmark.CentrelineSearch, "submit", no_search)
     ca_sd = benchmark.run([CA_SD], [first], **kwargs)
     assert (cache.hits, cache.misses) == (1, 1)
     merged = benchmark.merge(ca, ca_sd)
