@@ -388,13 +388,14 @@ def merge(first: Results, second: Results) -> Results:
 
 def fewest_centrelines(lines: Centrelines) -> Centrelines:
     """A batch's centrelines (B, N, ...) cut to the fewest slots, a power of two, that hold
-    every scene's valid ones. A padded slot yields only masked candidates, which no metric and
-    no aggregation counts, so the tables are the same, while an SD row runs its model and the
-    off-road tests of its N * K candidates on fewer slots (the embedded val split has 1-5 valid
-    centrelines of N = 8; the powers of two keep the compiled shapes to four)."""
+    every scene's valid ones, and at least two. A padded slot yields only masked candidates,
+    which no metric and no aggregation counts, so the tables are the same, while an SD row runs
+    its model and the off-road tests of its N * K candidates on fewer slots (the embedded val
+    split has 1-5 valid centrelines of N = 8). Powers of two from 2 keep the compiled shapes to
+    three (a batch of single centrelines is too rare to repay a compilation of its own)."""
     mask = np.asarray(lines.mask)
     slots = mask.shape[-1]
-    need = max(1, int(mask.sum(-1).max(initial=0)))
+    need = max(2, int(mask.sum(-1).max(initial=0)))
     keep = min(slots, 1 << (need - 1).bit_length())
     if keep == slots:
         return lines
