@@ -80,17 +80,22 @@ def _family(name: str) -> str:
 REPRODUCE_TRAIN_CONFIGS = {
     "lane_scorer": TRAIN_CONFIGS["lane_scorer"],
     "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=10, lr_boundaries=(8,)),
-    "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=28, lr_boundaries=(21,)),
+    "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=24, lr_boundaries=(18,)),
 }
-# Estimated from the small budget's measured minutes, in proportion to the epochs (a training
-# epoch and its validation cost the same in both).
-REPRODUCE_MINUTES_2_CORES = {
+# Wall minutes of the reproduce budget on 2 CPU cores. LaneGCN measured (2026-12-22: 66.5 min
+# with other jobs on the machine for its first three epochs; the seven alone took 5.8 min
+# each); the others estimated from the small budget's minutes, in proportion to the epochs and
+# scaled by the 60 / 47 that LaneGCN's measurement came out above its own such estimate.
+REPRODUCE_MINUTES_2_CORES = {"lane_scorer": 4, "lanegcn": 60} | {
     name: round(
         minutes
         * REPRODUCE_TRAIN_CONFIGS[_family(name)].epochs
         / TRAIN_CONFIGS[_family(name)].epochs
+        * 60
+        / 47
     )
     for name, minutes in TRAIN_MINUTES_2_CORES.items()
+    if name not in ("lane_scorer", "lanegcn")
 }
 
 # The paper: LaneGCN 36 epochs, batch 32, lr 1e-3 then 1e-4 from epoch 32; MultiPath++ 100

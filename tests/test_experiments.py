@@ -63,7 +63,7 @@ def test_a_row_trained_in_its_own_process_reports_its_failure(tmp_path):
 
 def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(tmp_path):
     """--config=reproduce: the same small models (so a small checkpoint's settings match), a
-    longer schedule with its lr drop, estimated at most an hour a row, in <runs>/reproduce/."""
+    longer schedule with its lr drop, a time estimate for every row, in <runs>/reproduce/."""
     import pytest
 
     from sdwrap import zoo
@@ -78,7 +78,8 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
     # The lane scorer's budget is the same in both, so they share its run.
     assert zoo.run_dir("lane_scorer", tmp_path, "reproduce") == tmp_path / "lane_scorer"
     minutes = {n: zoo.estimated_train_minutes(n, "reproduce") for n in zoo.LEARNED}
-    assert all(0 < m <= 60 for m in minutes.values()), minutes
-    assert minutes["lanegcn"] > zoo.estimated_train_minutes("lanegcn")
+    assert all(isinstance(m, int) and m > 0 for m in minutes.values()), minutes
+    for name in zoo.PREDICTORS:
+        assert minutes[name] > zoo.estimated_train_minutes(name), name
     with pytest.raises(ValueError, match="unknown config 'huge'; available: small, reproduce"):
         zoo.train_config("mpp", "huge")
