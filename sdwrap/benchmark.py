@@ -307,13 +307,15 @@ def run(
             if search_cache is not None:
                 search_cache.put(cached_at, found)
         found = fewest_centrelines(found)
+        unread = _one_slot(found)
         b = keep.size
         edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
         edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
         power = np.tile(powers, b)
         for e in entries:
             graph = jax.tree.map(lambda x: np.repeat(x, g, axis=0), graphs[e.name])
-            out = steps[e.name][1](flat, found, graph, kinds[a], power, edges, edge_mask)
+            read = found if e.wrapped else unread
+            out = steps[e.name][1](flat, read, graph, kinds[a], power, edges, edge_mask)
             for v, m in out.items():
                 rows.setdefault((e.name, v, a), []).append(
                     {k: np.asarray(x).reshape(b, g)[keep] for k, x in m.items()}
@@ -328,7 +330,7 @@ def run(
             graphs = {e.name: batch_graphs(e, scenes, b) for e in entries}
             for e in entries:
                 original, _ = steps[e.name]
-                out = original(scenes, lines, graphs[e.name])
+                out = original(scenes, lines if e.wrapped else _one_slot(lines), graphs[e.name])
                 for v, m in out.items():
                     rows.setdefault((e.name, v, ORIGINAL), []).append(
                         {k: np.asarray(x)[keep] for k, x in m.items()}
@@ -336,9 +338,14 @@ def run(
             for a in attacks:
                 perturbed = perturb(scenes, kinds[a])  # leaves (B, G, ...)
                 flat = jax.tree.map(_flatten_powers, perturbed)
-                cached_at = search_cache.path(flat) if search_cache is not None else None
-                found = search_cache.get(cached_at) if search_cache is not None else None
-                searched = None if found is not None else search.submit(_unstack(flat, b * g))
+                if not any(e.wrapped for e in entries):
+                    # Only SD rows read the perturbed maps' centrelines: stand-ins, unread.
+                    found = jax.tree.map(lambda x: np.repeat(np.asarray(x), g, axis=0), lines)
+                    searched = cached_at = None
+                else:
+                    cached_at = search_cache.path(flat) if search_cache is not None else None
+                    found = search_cache.get(cached_at) if search_cache is not None else None
+                    searched = None if found is not None else search.submit(_unstack(flat, b * g))
                 if pending is not None:  # evaluated while the workers search this attack
                     evaluate_attack(*pending)
                 pending = (a, scenes, keep, graphs, flat, found, searched, cached_at)
@@ -405,6 +412,13 @@ def fewest_centrelines(lines: Centrelines) -> Centrelines:
         mask=mask[:, :keep],
         lane_pieces=np.asarray(lines.lane_pieces)[:, :keep],
     )
+
+
+def _one_slot(lines: Centrelines) -> Centrelines:
+    """The first centreline slot alone: what a Cartesian row's step is handed (it reads no
+    centreline), so that its compiled shape does not follow the batch's slot count."""
+    return lines.replace(**{f: np.asarray(getattr(lines, f))[:, :1]
+                            for f in ("xy", "point_mask", "mask", "lane_pieces")})  # fmt: skip
 
 
 def _flatten_powers(x) -> np.ndarray:

@@ -191,21 +191,25 @@ def test_first_batches_hold_exactly_the_first_count_scenes(tiny_shards):
 def test_rows_evaluated_one_by_one_share_the_searches_and_merge_into_the_joint_run(
     smooth_turn_results, tmp_path, monkeypatch
 ):
-    """CA then CA-SD in two runs with a `SearchCache`: the second run searches nothing, and the
-    merged results are the joint run's, row for row; merging results of other scenes fails."""
+    """CA-SD then CA in two runs with a `SearchCache`, then CA-SD again: the Cartesian row
+    searches nothing (it reads no centreline of a perturbed map), the second SD run takes the
+    first one's searches from the cache, and the merged results are the joint run's, row for
+    row; merging results of other scenes fails."""
     joint, first = smooth_turn_results
     cache = benchmark.SearchCache(tmp_path)
     kwargs = dict(
         variants=("gs", "up_all"), attacks=("smooth_turn",), workers=1, progress=False,
         search_cache=cache,
     )  # fmt: skip
-    ca = benchmark.run([CA], [first], **kwargs)
+    benchmark.run([CA_SD], [first], **kwargs)
     assert (cache.hits, cache.misses) == (0, 1)
 
     def no_search(self, scenes):
         raise AssertionError("searched again")
 
     monkeypatch.setattr(benchmark.CentrelineSearch, "submit", no_search)
+    ca = benchmark.run([CA], [first], **kwargs)
+    assert (cache.hits, cache.misses) == (0, 1)
     ca_sd = benchmark.run([CA_SD], [first], **kwargs)
     assert (cache.hits, cache.misses) == (1, 1)
     merged = benchmark.merge(ca, ca_sd)
