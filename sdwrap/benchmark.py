@@ -307,7 +307,7 @@ def run(
             if search_cache is not None:
                 search_cache.put(cached_at, found)
         found = fewest_centrelines(found)
-        unread = _one_slot(found)
+        unread = _first_slots(found, 1)
         b = keep.size
         edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
         edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
@@ -321,6 +321,7 @@ def run(
                     {k: np.asarray(x).reshape(b, g)[keep] for k, x in m.items()}
                 )
 
+    searches = any(e.wrapped for e in entries)
     pending = None
     try:
         for batch in records:
@@ -328,9 +329,10 @@ def run(
             b = keep.size
             scenes, lines = batch.example.scene, fewest_centrelines(batch.example.centrelines)
             graphs = {e.name: batch_graphs(e, scenes, b) for e in entries}
+            unread = _first_slots(lines, 1)
             for e in entries:
                 original, _ = steps[e.name]
-                out = original(scenes, lines if e.wrapped else _one_slot(lines), graphs[e.name])
+                out = original(scenes, lines if e.wrapped else unread, graphs[e.name])
                 for v, m in out.items():
                     rows.setdefault((e.name, v, ORIGINAL), []).append(
                         {k: np.asarray(x)[keep] for k, x in m.items()}
@@ -338,9 +340,9 @@ def run(
             for a in attacks:
                 perturbed = perturb(scenes, kinds[a])  # leaves (B, G, ...)
                 flat = jax.tree.map(_flatten_powers, perturbed)
-                if not any(e.wrapped for e in entries):
+                if not searches:
                     # Only SD rows read the perturbed maps' centrelines: stand-ins, unread.
-                    found = jax.tree.map(lambda x: np.repeat(np.asarray(x), g, axis=0), lines)
+                    found = jax.tree.map(lambda x: np.repeat(x, g, axis=0), unread)
                     searched = cached_at = None
                 else:
                     cached_at = search_cache.path(flat) if search_cache is not None else None
@@ -404,20 +406,14 @@ def fewest_centrelines(lines: Centrelines) -> Centrelines:
     slots = mask.shape[-1]
     need = max(2, int(mask.sum(-1).max(initial=0)))
     keep = min(slots, 1 << (need - 1).bit_length())
-    if keep == slots:
-        return lines
-    return lines.replace(
-        xy=np.asarray(lines.xy)[:, :keep],
-        point_mask=np.asarray(lines.point_mask)[:, :keep],
-        mask=mask[:, :keep],
-        lane_pieces=np.asarray(lines.lane_pieces)[:, :keep],
-    )
+    return lines if keep == slots else _first_slots(lines, keep)
 
 
-def _one_slot(lines: Centrelines) -> Centrelines:
-    """The first centreline slot alone: what a Cartesian row's step is handed (it reads no
-    centreline), so that its compiled shape does not follow the batch's slot count."""
-    return lines.replace(**{f: np.asarray(getattr(lines, f))[:, :1]
+def _first_slots(lines: Centrelines, keep: int) -> Centrelines:
+    """The first `keep` centreline slots of a batch (B, N, ...). With keep = 1 it is what a
+    Cartesian row's step is handed (it reads no centreline), so that its compiled shape does
+    not follow the batch's slot count."""
+    return lines.replace(**{f: np.asarray(getattr(lines, f))[:, :keep]
                             for f in ("xy", "point_mask", "mask", "lane_pieces")})  # fmt: skip
 
 

@@ -225,10 +225,6 @@ class _LaneGraph:
         self.predecessors = _Lazy(lambda j: self._links(predecessors, j))
         self._lengths = _Lazy(lambda j: float(_arc(self.polylines[j])[-1]))
 
-    @classmethod
-    def from_scene(cls, lane_xy, lane_point_mask, lane_mask, successors, predecessors):
-        return cls(lane_xy, lane_point_mask, lane_mask, successors, predecessors)
-
     def _polyline(self, j: int) -> np.ndarray | None:
         if not self.lane_mask[j]:
             return None
@@ -471,7 +467,7 @@ def find_centrelines(scene: Scene, config: CentrelineConfig = CentrelineConfig()
     tv = np.asarray(scene.agent_xy, np.float64)[0, -1]
     history = history - tv  # the walk works relative to the TV (the origin of a TV-frame scene)
     behind_needed_m = history_length_m + cfg.behind_margin_m
-    graph = _LaneGraph.from_scene(
+    graph = _LaneGraph(
         np.asarray(scene.lane_xy, np.float64) - tv,
         np.asarray(scene.lane_point_mask, bool),
         np.asarray(scene.lane_mask, bool),
