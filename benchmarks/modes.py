@@ -1,6 +1,7 @@
 """Which modes of each row win, and whether its probabilities rank them.
 
     python benchmarks/modes.py [--models=mpp,mpp_sd,...] [--max_scenes=500] [--data=sumo:]
+        [--config=small|reproduce]
 
 For every row, on `--max_scenes` scenes of the split (see the flag), two views:
   model   the predictor's own K modes in its training frame (the TV frame for a Cartesian row,
@@ -55,6 +56,10 @@ flags.DEFINE_integer(
 flags.DEFINE_integer("sample_seed", 0, "seed of the --max_scenes sample of a dataset's units")
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
+flags.DEFINE_enum(
+    "config", "small", [c for c in zoo.CONFIGS if c != "paper"],
+    "the learned rows' budget: small (<runs>/<name>) or reproduce (<runs>/reproduce/<name>)",
+)  # fmt: skip
 flags.DEFINE_string("output_dir", "results/modes", "modes.md and modes.json")
 
 
@@ -110,12 +115,16 @@ def main(argv):
     )
     scenes = min(len(reader), FLAGS.max_scenes) if FLAGS.max_scenes else len(reader)
     wants_sd = any(n.endswith("_sd") for n in FLAGS.models)
-    prior = zoo.lane_scorer_prior(reader, FLAGS.runs) if wants_sd else None
+    prior = zoo.lane_scorer_prior(reader, FLAGS.runs, FLAGS.config) if wants_sd else None
     summary_rows, detail, records, skipped, speed_rows = [], [], [], [], []
     for name in FLAGS.models:
         try:
-            r = zoo.restored(name, reader, FLAGS.runs) if name in zoo.PREDICTORS else None
-            entry = r.entry() if r else zoo.entry(name, reader, FLAGS.runs)
+            r = (
+                zoo.restored(name, reader, FLAGS.runs, FLAGS.config)
+                if name in zoo.PREDICTORS
+                else None
+            )
+            entry = r.entry() if r else zoo.entry(name, reader, FLAGS.runs, FLAGS.config)
         except FileNotFoundError as error:
             skipped.append(f"{name}: {error}")
             continue

@@ -82,11 +82,14 @@ REPRODUCE_TRAIN_CONFIGS = {
     "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=10, lr_boundaries=(8,)),
     "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=24, lr_boundaries=(18,)),
 }
-# Wall minutes of the reproduce budget on 2 CPU cores. LaneGCN measured (2026-12-22: 66.5 min
+# Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-22: 66.5 min
 # with other jobs on the machine for its first three epochs; the seven alone took 5.8 min
-# each); the others estimated from the small budget's minutes, in proportion to the epochs and
-# scaled by the 60 / 47 that LaneGCN's measurement came out above its own such estimate.
-REPRODUCE_MINUTES_2_CORES = {"lane_scorer": 4, "lanegcn": 60} | {
+# each) and LaneGCN-SD (2026-12-22: 75.8 min, its first epoch sharing the machine with the lane
+# scorer's training; the quiet epochs 6.0-7.0 min of steps plus 0.4 of validation); the others
+# estimated from the small budget's minutes, in proportion to the epochs and scaled by the
+# 60 / 47 that LaneGCN's measurement came out above its own such estimate.
+MEASURED_REPRODUCE_MINUTES = {"lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 75}
+REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
         minutes
         * REPRODUCE_TRAIN_CONFIGS[_family(name)].epochs
@@ -95,7 +98,7 @@ REPRODUCE_MINUTES_2_CORES = {"lane_scorer": 4, "lanegcn": 60} | {
         / 47
     )
     for name, minutes in TRAIN_MINUTES_2_CORES.items()
-    if name not in ("lane_scorer", "lanegcn")
+    if name not in MEASURED_REPRODUCE_MINUTES
 }
 
 # The paper: LaneGCN 36 epochs, batch 32, lr 1e-3 then 1e-4 from epoch 32; MultiPath++ 100
