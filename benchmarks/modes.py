@@ -13,7 +13,9 @@ probable mode (0 = best, random = 2.5 for six modes), the mean correlation betwe
 probability and its path length, the mean sorted probabilities, and each mode's endpoint mean
 and spread (x ahead, y to the left [m]). For rows with ranking probabilities, misses by the
 TV's speed: MR1 beside the best mode's miss rate (the floor a perfect ranking leaves), per speed
-bin, so a dataset of faster TVs shows as such. Rows without a checkpoint are skipped with a note.
+bin, so a dataset of faster TVs shows as such. With an SD row, how far the futures move sideways
+in the frame of C*, the TV's against those of the other actors LaneGCN supervises (what an SD
+row's heads are trained on). Rows without a checkpoint are skipped with a note.
 Writes <output_dir>/modes.md and modes.json.
 """
 
@@ -24,6 +26,7 @@ import math
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
@@ -72,6 +75,40 @@ def _model_view(r: zoo.Restored):
         return mode_diagnostics(r.predict(scene, graph), scene)
 
     return jax.jit(jax.vmap(one))
+
+
+def _sideways_view():
+    """Per scene, in the frame of C*: how far each agent moves sideways over its future (d at
+    its last valid future step against d now) and whether it counts (heading along C*, as the
+    actors LaneGCN supervises, valid now, a future of 2+ steps)."""
+
+    def one(scene, lines, graph):
+        del graph
+        star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
+        f = frame_of_training_centreline(scene, lines.xy, lines.point_mask, star)
+        steps = jnp.arange(f.future_valid.shape[1])
+        last = jnp.max(jnp.where(f.future_valid, steps, -1), axis=1)
+        d_end = jnp.take_along_axis(f.future_xy[..., 1], jnp.maximum(last, 0)[:, None], 1)[:, 0]
+        along = jnp.cos(f.agent_heading[:, -1]) >= 0
+        return {
+            "move_m": jnp.abs(d_end - f.agent_xy[:, -1, 1]),
+            "counted": along & f.agent_valid[:, -1] & (last >= 1),
+        }
+
+    return jax.jit(jax.vmap(one))
+
+
+def _sideways_rows(values) -> list[list[str]]:
+    move, counted = values["move_m"], values["counted"]
+    rows = []
+    for who, column in (("TV", slice(0, 1)), ("other actors heading along it", slice(1, None))):
+        x = move[:, column][counted[:, column]]
+        shares = [f"{100 * np.mean(x > m):.1f}" if x.size else "-" for m in SIDEWAYS_M]
+        rows.append([who, str(x.size), *shares, f"{x.mean():.2f}" if x.size else "-"])
+    return rows
+
+
+SIDEWAYS_M = (3.5, 7.5, 12.0)
 
 
 def _output_view(entry: benchmark.Entry, prior):
@@ -162,6 +199,10 @@ def main(argv):
                 detail.append([entry.name, view, str(k), f"{100 * s['win_share'][k]:.1f}",
                                _fmt(s["endpoint_mean"][k], 1), _fmt(s["endpoint_std"][k], 1),
                                f"{s['mean_probability'][k]:.3f}"])  # fmt: skip
+    sideways = None
+    if wants_sd:  # data alone: what the SD rows' heads are trained on
+        ca = zoo.entry("ca", reader)
+        sideways = _sideways_rows(_collect({"s": _sideways_view()}, ca, reader, scenes)["s"])
     where = f"{FLAGS.data} {FLAGS.split}" if FLAGS.data.startswith("sumo") else FLAGS.data
     parts = [
         f"# Modes on {scenes} scenes of {where}",
@@ -205,6 +246,15 @@ def main(argv):
                 ],
                 speed_rows,
             ),  # fmt: skip
+        ]
+    if sideways is not None:
+        parts += [
+            "## Sideways moves in the frame of the TV's training centreline C* (what an SD "
+            "row's heads are trained on: the TV and the other actors LaneGCN supervises)",
+            benchmark.markdown(
+                ["agents", "futures", *(f"> {m:g} m [%]" for m in SIDEWAYS_M), "mean [m]"],
+                sideways,
+            ),
         ]
     if skipped:
         parts.append("Skipped (no checkpoint):\n" + "\n".join(f"- {s}" for s in skipped))

@@ -118,3 +118,5 @@ def test_the_script_on_the_argoverse_2_sample(tmp_path):
     table = [line for line in text.splitlines() if line.startswith("| ")][:3]
     assert len({line.count("|") for line in table}) == 1, table  # header and rows agree
     assert "mpp: " in text and "no checkpoint" in text
+    # With an SD row: the sideways moves in the frame of C*, the TV's and the other actors'.
+    assert "| TV | 1 |" in text and "| other actors heading along it |" in text
