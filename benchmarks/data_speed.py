@@ -79,13 +79,14 @@ def stage_times(root: Path) -> dict[str, float]:
             shards.classify_tv_future(scene, lines)
             shards.tv_future_on_road(scenario, np.asarray(scene.future_valid).shape[1])
             t3 = time.perf_counter()
-            shards.encode_record(shards.make_record(scenario))
+            record = shards.make_record(scenario)  # the same three stages again, untimed
             t4 = time.perf_counter()
+            shards.encode_record(record)
+            t5 = time.perf_counter()
             totals["scene"] += t1 - t0
             totals["centrelines"] += t2 - t1
             totals["label"] += t3 - t2
-            # make_record repeats scene, centrelines and label: encode is what it adds.
-            totals["encode"] += max((t4 - t3) - (t3 - t0), 0.0)
+            totals["encode"] += t5 - t4
             count += 1
     return {stage: seconds / max(count, 1) for stage, seconds in totals.items()}
 
