@@ -35,6 +35,7 @@ from sdwrap.centrelines import training_centreline
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.diagnostics import misses_by_speed, mode_diagnostics, summarise_modes
+from sdwrap.models.lanegcn import sideways_move
 from sdwrap.training.data import epoch_batches, evaluation_shards
 from sdwrap.wrapper import frame_of_training_centreline
 
@@ -86,12 +87,10 @@ def _sideways_view():
         del graph
         star = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
         f = frame_of_training_centreline(scene, lines.xy, lines.point_mask, star)
-        steps = jnp.arange(f.future_valid.shape[1])
-        last = jnp.max(jnp.where(f.future_valid, steps, -1), axis=1)
-        d_end = jnp.take_along_axis(f.future_xy[..., 1], jnp.maximum(last, 0)[:, None], 1)[:, 0]
+        last = jnp.max(jnp.where(f.future_valid, jnp.arange(f.future_valid.shape[1]), -1), 1)
         along = jnp.cos(f.agent_heading[:, -1]) >= 0
         return {
-            "move_m": jnp.abs(d_end - f.agent_xy[:, -1, 1]),
+            "move_m": sideways_move(f.future_xy, f.future_valid, f.agent_xy[:, -1]),
             "counted": along & f.agent_valid[:, -1] & (last >= 1),
         }
 

@@ -80,6 +80,9 @@ def _family(name: str) -> str:
 REPRODUCE_TRAIN_CONFIGS = {
     "lane_scorer": TRAIN_CONFIGS["lane_scorer"],
     "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=10, lr_boundaries=(8,)),
+    # LaneGCN-SD's loop is slower than LaneGCN's (1.5 against 1.8-1.9 steps/s): 10 epochs took
+    # 75.8 min (2026-12-22), so it gets the 8 that fit the hour.
+    "lanegcn_sd": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=8, lr_boundaries=(6,)),
     "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=24, lr_boundaries=(18,)),
 }
 # Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-22: 66.5 min
@@ -149,14 +152,15 @@ def _check_config(config: str) -> None:
         raise ValueError(f"unknown config {config!r}; available: {', '.join(CONFIGS)}")
 
 
-def model(family: str, config: str = "small") -> Model:
-    """The named family's model at the size of `config` (`MODEL_SIZES`)."""
+def model(family: str, config: str = "small", frame: str = "cartesian") -> Model:
+    """The named family's model at the size of `config` (`MODEL_SIZES`), as trained in `frame`
+    (LaneGCN-SD supervises fewer actors, `lanegcn.sd_config`; its parameters are the same)."""
     _check_config(config)
     config = MODEL_SIZES[config]
     if family == "lanegcn":
-        from sdwrap.models.lanegcn import lanegcn_model
+        from sdwrap.models.lanegcn import lanegcn_model, sd_config
 
-        return lanegcn_model(config)
+        return lanegcn_model(sd_config(config) if frame == "sd" else config)
     if family == "mpp":
         from sdwrap.models.multipath import multipath_model
 
@@ -175,8 +179,13 @@ def run_dir(name: str, runs: str | Path = DEFAULT_RUNS, config: str = "small") -
 
 def train_config(name: str, config: str = "small", **overrides) -> TrainConfig:
     _check_config(config)
-    key = name if name == "lane_scorer" else parse_model_name(name)[0]
     table = TRAIN_TABLES[config]
+    if name == "lane_scorer":
+        key = name
+    else:
+        family, frame, _ = parse_model_name(name)
+        # The SD twin's own budget where it has one.
+        key = f"{family}_sd" if frame == "sd" and f"{family}_sd" in table else family
     if key not in table:
         raise ValueError(f"no {config} training config for {name!r}")
     return dataclasses.replace(table[key], **overrides)
@@ -187,7 +196,7 @@ def task(name: str, config: str = "small", prior: Prior | None = None):
     if name == "lane_scorer":
         return lane_scorer_task()[0]
     family, frame, history = parse_model_name(name)
-    return predictor_task(model(family, config), frame=frame, history=history, prior=prior,
+    return predictor_task(model(family, config, frame), frame=frame, history=history, prior=prior,
                           name=name)  # fmt: skip
 
 

@@ -83,3 +83,21 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
         assert minutes[name] > zoo.estimated_train_minutes(name), name
     with pytest.raises(ValueError, match="unknown config 'huge'; available: small, reproduce"):
         zoo.train_config("mpp", "huge")
+    # LaneGCN-SD's slower loop gets fewer epochs in the hour; its DO and NH twins are
+    # Cartesian and train like LaneGCN.
+    sd, cartesian = (
+        zoo.train_config("lanegcn_sd", "reproduce"),
+        zoo.train_config("lanegcn_do", "reproduce"),
+    )
+    assert sd.epochs < cartesian.epochs == zoo.train_config("lanegcn", "reproduce").epochs
+    assert zoo.train_config("lanegcn_sd") == zoo.train_config("lanegcn")
+
+
+def test_lanegcn_sd_trains_with_fewer_actors_supervised_and_the_same_parameters():
+    from sdwrap import zoo
+
+    cartesian, sd = zoo.model("lanegcn"), zoo.model("lanegcn", frame="sd")
+    assert sd.config.supervise_sideways_max_m is not None
+    assert cartesian.config.supervise_sideways_max_m is None
+    assert zoo.task("lanegcn_sd").model_config["supervise_sideways_max_m"] > 0
+    assert zoo.model("mpp", frame="sd").config == zoo.model("mpp").config

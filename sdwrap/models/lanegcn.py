@@ -78,6 +78,10 @@ class LaneGCNConfig:
       of the scene's x axis (the TV's heading), the TV always; None: every actor. Heads shared
       by all actors and regressing in the scene's frame otherwise give one head to oncoming
       traffic, which points behind the TV.
+    supervise_sideways_max_m: supervise only the actors whose future moves at most this far
+      sideways in the scene's frame (`sideways_move`), the TV always; None: no such limit. For
+      training in the frame of C* (`sd_config`), where the TV's own future stays along the
+      frame's x axis and the other actors' need not.
     output_frame: "scene" (official): each head regresses positions in the scene's frame, so
       with every actor supervised a head can specialise in actors that drive against the TV
       (oncoming traffic) and point behind the TV itself; "actor": each head regresses in the
@@ -113,6 +117,7 @@ class LaneGCNConfig:
     cls_ignore_m: float = 0.2
     supervise_all_actors: bool = True
     supervise_heading_max_rad: float | None = None
+    supervise_sideways_max_m: float | None = None
     output_frame: str = "scene"
     max_lanes: int | None = None
     max_agents: int | None = None
@@ -164,6 +169,22 @@ CONFIGS = {
         fusion_layers=1,
     ),
 }
+
+
+# In the frame of C*, the TV's future ends more than 3.5 m sideways of where it starts in 0.8% of
+# 500 SUMO val scenes, the other actors heading along C* in 22.2% of 3,333 (`benchmarks/modes.py`
+# with an SD row): they turn off C*, or drive a road the frame bends. Trained on them, LaneGCN-SD
+# gave two of its six heads to that motion (mean endpoints 15 m left and right of C*, the
+# min-FDE head in 0.8% and 1.4% of scenes at the reproduce budget, 2026-12-22). The SD model
+# is asked about the TV only, and the TV's turns are other centrelines: supervise the actors
+# whose future stays within a lane change of where they are, as the TV's does.
+SD_SIDEWAYS_MAX_M = 3.5
+
+
+def sd_config(config: str | LaneGCNConfig) -> LaneGCNConfig:
+    """The config of a LaneGCN trained in the frame of C* (the SD twin): `config` with only
+    the actors whose future stays along the frame supervised (`SD_SIDEWAYS_MAX_M`)."""
+    return dataclasses.replace(get_config(config), supervise_sideways_max_m=SD_SIDEWAYS_MAX_M)
 
 
 def get_config(config: str | LaneGCNConfig) -> LaneGCNConfig:
@@ -659,6 +680,15 @@ def _smooth_l1(x):
     return jnp.where(ax < 1.0, 0.5 * x * x, ax - 0.5)  # beta = 1
 
 
+def sideways_move(future_xy, future_valid, agent_xy_now):
+    """Per agent, |y at its last valid future step - y now| in the scene's frame; 0 without a
+    valid future step. future_xy (A, Tf, 2), future_valid (A, Tf), agent_xy_now (A, 2)."""
+    steps = jnp.arange(future_valid.shape[-1])
+    last = jnp.max(jnp.where(future_valid, steps, -1), axis=-1)
+    y_end = jnp.take_along_axis(future_xy[..., 1], jnp.maximum(last, 0)[:, None], axis=-1)[:, 0]
+    return jnp.where(last >= 0, jnp.abs(y_end - agent_xy_now[:, 1]), 0.0)
+
+
 def lanegcn_loss_terms(reg, cls, gt, has, actor_mask, cfg: LaneGCNConfig) -> dict[str, jax.Array]:
     """The official loss's sums and counts for one scene.
 
@@ -776,6 +806,9 @@ def lanegcn_model(
         if cfg.supervise_heading_max_rad is not None:
             along = jnp.cos(feats.actor_heading) >= math.cos(cfg.supervise_heading_max_rad)
             supervised = supervised & (along | is_tv)
+        if cfg.supervise_sideways_max_m is not None:
+            move = sideways_move(scene.future_xy, scene.future_valid, scene.agent_xy[:, -1])
+            supervised = supervised & ((move <= cfg.supervise_sideways_max_m) | is_tv)
         terms = lanegcn_loss_terms(reg, cls, scene.future_xy, scene.future_valid, supervised, cfg)
         total = pooled_loss(terms, cfg)
         diagnostics = dict(terms)
