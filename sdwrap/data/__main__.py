@@ -2,12 +2,15 @@
 
     python -m sdwrap.data --source=av2 --path=DIR --output=OUT [--workers=2] [--max_scenarios=N]
         [--option=KEY=VALUE ...] [--records_per_shard=1024] [--overwrite]
+        [--runner=beam --beam_options="--runner=DirectRunner --direct_num_workers=2"]
 
 --source picks the reader (`sdwrap.data.sources`: av2, sumo, commonroad, av1, av2_sensor),
 --option passes reader options (e.g. --option=split=val for sumo, --option=num_history=20).
 The scene and centreline settings are the defaults of `SceneConfig` and `CentrelineConfig`;
 change them in code (`sdwrap.data.shards.preprocess`). Shards, manifest and summary format:
-`sdwrap.data.shards`.
+`sdwrap.data.shards`. --runner=beam runs the same preprocessing as an Apache Beam pipeline
+(`sdwrap.data.beam_pipeline`, the optional extra: pip install -e '.[beam]'), with Beam's own
+flags in --beam_options; its workers are Beam's, so --workers is for the default runner only.
 """
 
 from __future__ import annotations
@@ -27,6 +30,15 @@ flags.DEFINE_integer("records_per_shard", 1024, "scenes per shard file")
 flags.DEFINE_multi_string("option", [], "reader option KEY=VALUE (value parsed as JSON if it can)")
 flags.DEFINE_bool("overwrite", False, "replace an existing shard directory")
 flags.DEFINE_bool("progress", True, "show a progress bar")
+flags.DEFINE_enum(
+    "runner", "multiprocessing", ["multiprocessing", "beam"],
+    "multiprocessing: --workers processes here; beam: an Apache Beam pipeline",
+)  # fmt: skip
+flags.DEFINE_string(
+    "beam_options", "",
+    "Beam pipeline flags for --runner=beam, e.g. '--runner=DirectRunner --direct_num_workers=2 "
+    "--direct_running_mode=multi_processing' (default: the DirectRunner in this process)",
+)  # fmt: skip
 flags.mark_flag_as_required("output")
 
 
@@ -40,17 +52,7 @@ def main(argv) -> None:
     except ValueError as error:
         raise app.UsageError(f"--option: {error}") from None
     try:
-        manifest = shards.preprocess(
-            FLAGS.source,
-            FLAGS.path or "",
-            FLAGS.output,
-            options=options,
-            workers=FLAGS.workers,
-            max_scenarios=FLAGS.max_scenarios,
-            records_per_shard=FLAGS.records_per_shard,
-            overwrite=FLAGS.overwrite,
-            progress=FLAGS.progress,
-        )
+        manifest = _preprocess(options)
     except (shards.NoSpaceError, FileExistsError) as error:
         raise SystemExit(f"error: {error}") from None
     except shards.ShardError:
@@ -60,6 +62,38 @@ def main(argv) -> None:
     except (sources.SourceNotAvailable, FileNotFoundError) as error:
         raise app.UsageError(str(error)) from None
     print(shards.format_summary(manifest, FLAGS.output))
+
+
+def _preprocess(options: dict) -> dict:
+    common = {
+        "options": options,
+        "max_scenarios": FLAGS.max_scenarios,
+        "records_per_shard": FLAGS.records_per_shard,
+        "overwrite": FLAGS.overwrite,
+    }
+    if FLAGS.runner == "multiprocessing":
+        if FLAGS.beam_options:
+            raise app.UsageError("--beam_options needs --runner=beam")
+        return shards.preprocess(
+            FLAGS.source, FLAGS.path or "", FLAGS.output, workers=FLAGS.workers,
+            progress=FLAGS.progress, **common,
+        )  # fmt: skip
+    if FLAGS["workers"].present:
+        raise app.UsageError(
+            "--workers is for --runner=multiprocessing; give Beam's workers in --beam_options "
+            "(e.g. --direct_num_workers=2)"
+        )
+    try:
+        from sdwrap.data import beam_pipeline
+    except ImportError as error:  # Beam is not installed: the message names the extra
+        raise SystemExit(f"error: {error}") from None
+    try:
+        return beam_pipeline.preprocess(
+            FLAGS.source, FLAGS.path or "", FLAGS.output, beam_options=FLAGS.beam_options,
+            **common,
+        )  # fmt: skip
+    except beam_pipeline.PipelineFailed as error:  # Beam's logs above have the traceback
+        raise SystemExit(f"error: {error}") from None
 
 
 if __name__ == "__main__":

@@ -30,6 +30,9 @@ seeded, per-epoch permutation without holding the dataset in memory (records are
 demand, decoded and stacked into fixed-size batches in prefetch threads or processes), and the
 iterator state is checkpointable (`get_state` / `set_state`).
 
+`sdwrap.data.beam_pipeline` writes the same directory with an Apache Beam pipeline (`python -m
+sdwrap.data --runner=beam`); its shards hold whole groups of units, so their counts vary.
+
 Integrity. Shards are written under a temporary name (`.scenes-00000.array_record.tmp`), closed,
 hashed, fsynced and renamed; the manifest is written the same way, last. A run stopped by an
 error or Ctrl-C deletes its temporary file and the shards it finished; a killed run can leave
@@ -609,7 +612,20 @@ class _EventSkips(sources.SkipCounter):
             self.events.append(("skip", reason, where, message, count))
 
 
-def _run_task(task: tuple) -> list[tuple]:
+def _worker_settings(source: str, path: str, options: Mapping[str, Any], configs) -> dict:
+    """What `_run_task` needs besides its task: the source, its path and options, the configs."""
+    scene_config, centreline_config, mix_config = configs
+    return {
+        "source": source,
+        "path": path,
+        "options": dict(options),
+        "scene_config": scene_config,
+        "centreline_config": centreline_config,
+        "mix_config": mix_config,
+    }
+
+
+def _run_task(task: tuple, settings: Mapping[str, Any] | None = None) -> list[tuple]:
     """Run one task in a worker, returning its events in order.
 
     A task is ('unit', unit, limit[, spread]): read a unit of the source in the worker, or
@@ -624,9 +640,12 @@ def _run_task(task: tuple) -> list[tuple]:
     reader or of `make_record`, or any other exception: `sources.UNEXPECTED_ERROR`, with the
     exception type and the line that raised it) becomes a skip event with its reason, and the
     records built before it stay.
+
+    `settings` (source, path, options, configs) default to this worker's `_init_worker` ones;
+    the Beam runner passes its own (`sdwrap.data.beam_pipeline`).
     """
     kind, payload, limit, *spread = task
-    cfg = _WORKER
+    cfg = _WORKER if settings is None else settings
     events: list[tuple] = []
     if kind == "unit":
         skips = _EventSkips(events)
@@ -730,8 +749,42 @@ class _Tally:
         self.waypoints += waypoints
         self.fallbacks += fallback
 
+    def take(self, event: tuple) -> None:
+        """Count, and write if it is a record, one event of `_run_task`."""
+        if event[0] == "skip":
+            self.skip(*event[1:])
+        else:
+            self.record(*event[1:])
+
+    def counts(self) -> dict[str, Any]:
+        """The counts of this tally (not its shards), for another process's `absorb`."""
+        return {
+            "skipped": self.skips.to_json(),
+            "mix": dict(self.mix),
+            "on_road": self.on_road,
+            "waypoints": self.waypoints,
+            "fallbacks": self.fallbacks,
+            "scenarios_read": self.scenarios_read,
+            "spec_key": self.spec_key,
+        }
+
+    def absorb(self, counts: Mapping[str, Any], where: str) -> None:
+        """Add the `counts` of a tally over the units that follow this one's: skips (the first
+        examples of each reason stay the first met), mix, on-road waypoints, fallbacks."""
+        spec = counts["spec_key"]
+        if spec is not None and self.spec_key is not None and spec != self.spec_key:
+            # One tally skips such records as SHAPE_MISMATCH; across tallies it is an error.
+            raise ValueError(f"{where}: record shapes {spec} differ from {self.spec_key}")
+        self.spec_key = self.spec_key or spec
+        self.skips.merge(sources.SkipCounter.from_json(counts["skipped"]))
+        self.mix.update(counts["mix"])
+        self.on_road += counts["on_road"]
+        self.waypoints += counts["waypoints"]
+        self.fallbacks += counts["fallbacks"]
+        self.scenarios_read += counts["scenarios_read"]
+
     def manifest(
-        self, *, source, path, options, configs, units, workers, started, sample=None
+        self, *, source, path, options, configs, units, workers, started, sample=None, runner=None
     ) -> dict:
         if not self.written:
             raise ValueError(
@@ -763,6 +816,8 @@ class _Tally:
                 "seconds": round(time.time() - started, 3),
                 # How the scenes were drawn: None, the first ones in unit order.
                 "sample": sample,
+                # Only the Beam runner says which runner wrote the shards ('beam:DirectRunner').
+                **({"runner": runner} if runner else {}),
             },
             "created_unix_s": round(time.time(), 3),
         }
@@ -911,14 +966,7 @@ def preprocess(
     with _removed_if_failed(out):
         manifest_path = _prepare_output(out, overwrite)
         configs = (scene_config, centreline_config, mix_config)
-        settings = {
-            "source": source,
-            "path": path,
-            "options": options,
-            "scene_config": scene_config,
-            "centreline_config": centreline_config,
-            "mix_config": mix_config,
-        }
+        settings = _worker_settings(source, path, options, configs)
         skips = sources.SkipCounter()
         limit = int(max_scenarios)
         sample = None
@@ -947,10 +995,7 @@ def preprocess(
                 for event in events:
                     if limit and tally.written >= limit:
                         break
-                    if event[0] == "skip":
-                        tally.skip(*event[1:])
-                    else:
-                        tally.record(*event[1:])
+                    tally.take(event)
                 bar.update(1 if src.parallel_units else len(events))
                 bar.set_postfix(written=tally.written, skipped=skips.total, refresh=False)
                 # The share of the run done, for the space a `NoSpaceError` says the run needs.
@@ -981,7 +1026,7 @@ def format_summary(manifest: Mapping[str, Any], output: str | Path = "") -> str:
         f"(config {manifest['config_hash']})",
         f"  units {s['units']}, scenarios read {s['scenarios_read']}, scenes written "
         f"{s['written']} in {len(manifest['shards'])} shard(s), {size_mb:.2f} MB, "
-        f"{s['seconds']:.1f} s with {s['workers']} worker(s)",
+        f"{s['seconds']:.1f} s {_ran_on(s)}",
         f"  skipped {skips.format()}",
     ]
     for reason, examples in sorted(skips.examples.items()):
@@ -1000,6 +1045,15 @@ def format_summary(manifest: Mapping[str, Any], output: str | Path = "") -> str:
         f"({100 * s['centreline_fallbacks'] / n:.1f}%)"
     )
     return "\n".join(lines)
+
+
+def _ran_on(summary: Mapping[str, Any]) -> str:
+    """'with 2 worker(s)', or for the Beam runner 'on beam:DirectRunner' (its own workers)."""
+    workers = f"with {summary['workers']} worker(s)"
+    runner = summary.get("runner")
+    if not runner:
+        return workers
+    return f"on {runner}" + (f" {workers}" if summary["workers"] else "")
 
 
 # ----------------------------------------------------------------------------------------------
