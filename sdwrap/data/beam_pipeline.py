@@ -84,12 +84,17 @@ class PipelineFailed(RuntimeError):
     in a RuntimeError); the message names the output folder."""
 
 
+def _group_units(units: Sequence[str], index: int, units_per_group: int) -> list[str]:
+    """The units of shard group `index`: consecutive units, so group order is unit order."""
+    return list(units[index * units_per_group : (index + 1) * units_per_group])
+
+
 def shard_groups(units: Sequence[str], units_per_group: int) -> list[tuple[int, list[str]]]:
-    """(group index, its units): consecutive units, so group order is unit order."""
+    """(group index, its units) for every group (`_group_units`)."""
     if units_per_group < 1:
         raise ValueError(f"units_per_group must be >= 1, got {units_per_group}")
-    n = units_per_group
-    return [(g, list(units[i : i + n])) for g, i in enumerate(range(0, len(units), n))]
+    count = -(-len(units) // units_per_group)
+    return [(g, _group_units(units, g, units_per_group)) for g in range(count)]
 
 
 class _WriteGroup(beam.DoFn):
@@ -106,8 +111,7 @@ class _WriteGroup(beam.DoFn):
         self.units = json.loads((Path(self.staging) / UNITS).read_text())
 
     def process(self, index: int):
-        n = self.units_per_group
-        units = self.units[index * n : (index + 1) * n]
+        units = _group_units(self.units, index, self.units_per_group)
         # A fresh folder per attempt: a retry never writes into the files of another attempt.
         folder = Path(self.staging) / f"group-{index:06d}-{uuid.uuid4().hex[:8]}"
         # ShardWriter deletes this attempt's files if anything below raises.
