@@ -84,6 +84,9 @@ REPRODUCE_TRAIN_CONFIGS = {
     # 75.8 min (2026-12-22), so it gets the 8 that fit the hour.
     "lanegcn_sd": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=8, lr_boundaries=(6,)),
     "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=24, lr_boundaries=(18,)),
+    # MultiPath++-SD's loop is slower than MultiPath++'s (the small budget: 25 against 21 min
+    # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
+    "mpp_sd": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=20, lr_boundaries=(15,)),
 }
 # Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-22: 66.5 min
 # with other jobs on the machine for its first three epochs; the seven alone took 5.8 min
@@ -95,7 +98,7 @@ MEASURED_REPRODUCE_MINUTES = {"lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 59}
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
         minutes
-        * REPRODUCE_TRAIN_CONFIGS[_family(name)].epochs
+        * REPRODUCE_TRAIN_CONFIGS.get(name, REPRODUCE_TRAIN_CONFIGS[_family(name)]).epochs
         / TRAIN_CONFIGS[_family(name)].epochs
         * 60
         / 47
