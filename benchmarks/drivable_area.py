@@ -20,8 +20,10 @@ change, by how far the ground truth ends off the straight line CA extrapolates (
 curvature together) and by the SUMO category; the SUMO ORP reweighted to the real samples' mix
 of those lateral groups; and (--noise_free) the same SUMO scenes without the tracking noise.
 
-    python benchmarks/drivable_area.py [--num_sumo=600] [--cache_dir=DIR] [--workers=1]
-        [--noise_free] [--real_data=../shared/data]
+    python benchmarks/drivable_area.py [--num_sumo=600] [--noise_free] [--real_data=../shared/data]
+
+The SUMO scenes are simulated in this process (`sumo.iter_split`: world-frame scenarios with
+their networks' whole maps, which the shards do not keep).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from absl import app, flags
 from sdwrap import console, metrics
 from sdwrap.baselines import constant_acceleration_sd
 from sdwrap.centrelines import find_centrelines
-from sdwrap.data import sources, sumo, sumo_networks
+from sdwrap.data import shards, sources, sumo, sumo_networks
 from sdwrap.data.recordings import lane_polygon
 from sdwrap.models.constant_acceleration import constant_acceleration
 from sdwrap.scene import build_scene, scene_to_world, stack_scenes
@@ -47,8 +49,6 @@ from sdwrap.scene import build_scene, scene_to_world, stack_scenes
 FLAGS = flags.FLAGS
 _SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 flags.DEFINE_integer("num_sumo", 600, "SUMO val scenes (the first ones of the default val split)")
-flags.DEFINE_string("cache_dir", None, "SUMO cache root (default ~/.cache/sdwrap/sumo)")
-flags.DEFINE_integer("workers", 1, "SUMO generation processes")
 flags.DEFINE_integer("batch_size", 32, "scenes per jitted batch")
 flags.DEFINE_bool("noise_free", False, "also evaluate the same SUMO scenes without tracking noise")
 flags.DEFINE_string("real_data", str(_SHARED), "folder with av2/ and commonroad_ngsim/")
@@ -70,7 +70,7 @@ def sumo_config(num: int, **overrides) -> sumo.SumoConfig:
 
 
 def sumo_net(config: sumo.SumoConfig, index: int, folder: Path) -> Path:
-    """The .net.xml of val network `index`, drawn as `sumo.generate_network` draws it."""
+    """The .net.xml of val network `index`, drawn as `sumo.simulate_network` draws it."""
     rng = sumo.network_rng(config, "val", index)
     weights = np.array(config.network_weights, np.float64)
     kind = config.network_kinds[int(rng.choice(len(weights), p=weights / weights.sum()))]
@@ -368,21 +368,20 @@ def main(argv):
 
     # SUMO: the first num_sumo val scenes; every area on the same scenes and predictions.
     config = sumo_config(FLAGS.num_sumo)
-    sumo.generate(config, FLAGS.cache_dir, workers=FLAGS.workers)
-    summary = sumo.summary(config, FLAGS.cache_dir, print_summary=False)
-    scenarios = sumo.load_split("val", config, FLAGS.cache_dir)
+    scenarios = list(sumo.iter_split("val", config))
     maps, net_lanes = sumo_maps(config, scenarios)
+    on_road = np.mean([shards.tv_future_on_road(s, s.num_future).mean() for s in scenarios])
     print(
-        f"SUMO val: {len(scenarios)} scenes on {len(net_lanes)} networks; manifest "
+        f"SUMO val: {len(scenarios)} scenes on {len(net_lanes)} networks "
         f"(GENERATOR_VERSION {sumo.GENERATOR_VERSION}): "
-        f"{summary['val']['on_road_share']:.2%} of TV future waypoints on the drivable area"
+        f"{on_road:.2%} of TV future waypoints on the drivable area"
     )
     rec = evaluate(scenarios, maps)
     sumo_recs, real_recs = {"sumo": rec}, {}
-    labels = sumo.load_labels("val", config, FLAGS.cache_dir)["category"]
+    labels = np.array([s.labels["selection_category"] for s in scenarios])
     assert len(labels) == len(rec.speed), "a scene could not be built: labels out of step"
     groups = groups_of(rec)
-    groups.update({f"category {c}": labels == k for k, c in enumerate(sumo.CATEGORIES)})
+    groups.update({f"category {c}": labels == c for c in sumo.CATEGORIES})
     for name, by_net in maps.items():
         _summaries("sumo", rec, name, groups, lambda i, m=by_net: m[rec.network[i]], out)
         triples = [(net_lanes[k], a, lanes_surface(net_lanes[k])) for k, a in by_net.items()]
@@ -391,8 +390,7 @@ def main(argv):
 
     if FLAGS.noise_free:
         clean = sumo_config(FLAGS.num_sumo, noise_white_m=0.0, noise_drift_m=0.0)
-        sumo.generate(clean, FLAGS.cache_dir, workers=FLAGS.workers)
-        clean_scenes = sumo.load_split("val", clean, FLAGS.cache_dir)
+        clean_scenes = list(sumo.iter_split("val", clean))
         rec_clean = evaluate(clean_scenes, maps)
         sumo_recs["sumo noise-free"] = rec_clean
         clean_groups = groups_of(rec_clean)

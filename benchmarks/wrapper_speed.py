@@ -28,11 +28,11 @@ import numpy as np
 from absl import app, flags
 
 from sdwrap import aggregate, console, frenet
-from sdwrap.centrelines import find_centrelines
-from sdwrap.data import sumo
+from sdwrap.data.shards import ShardReader
 from sdwrap.frenet import usable_centrelines
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
-from sdwrap.scene import build_scene, to_device
+from sdwrap.scene import to_device
+from sdwrap.training.data import prepared_shards
 from sdwrap.wrapper import Candidates, predict_in_frame, wrap_predict
 
 FLAGS = flags.FLAGS
@@ -55,9 +55,9 @@ def _median_seconds(fn, repeats: int) -> float:
 def _scene_and_lines(index: int):
     """A SUMO val scene whose centreline search found real lanes (not the fallback)."""
     seen = 0
-    for scenario in sumo.iter_split("val"):
-        scene = build_scene(scenario)
-        lines = find_centrelines(scene)
+    # The records hold build_scene and find_centrelines of every scene (default configs).
+    for record in ShardReader(prepared_shards("sumo:", "val", workers=1)):
+        scene, lines = record.example.scene, record.example.centrelines
         if lines.is_fallback:
             continue
         if seen == index:

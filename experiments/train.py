@@ -100,7 +100,7 @@ def load(data: str):
         raise app.UsageError(
             f"--data: unknown source {source!r}; available: {', '.join(sources.source_names())}"
         )
-    options = {"split": FLAGS.split} if source == "sumo" else {}
+    options = {"split": FLAGS.split} if sources.SOURCES[source].split_size else {}
     return sources.iter_scenarios(source, path, **options)
 
 

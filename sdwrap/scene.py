@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -75,6 +76,8 @@ class Scenario:
     tracks_xy: (A, T, 2) float64 world positions; tracks_valid: (A, T) bool.
     tracks_heading: (A, T) float64 yaw [rad] when the source records it, else None (derived
       from motion when a `Scene` is built).
+    labels: per-scene labels a reader knows (str -> bool, int, float or str; e.g. the SUMO
+      generator's selection labels), carried into the scene's shard record (`Record.labels`).
     """
 
     scenario_id: str
@@ -89,6 +92,7 @@ class Scenario:
     tracks_heading: np.ndarray | None = None
     agent_ids: Sequence[str] | None = None
     source: str = ""
+    labels: Mapping[str, Any] | None = None
 
     @property
     def num_future(self) -> int:

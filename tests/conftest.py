@@ -8,7 +8,7 @@ import jax
 import pytest
 from roads import TINY_SUMO
 
-from sdwrap.data import shards, sumo
+from sdwrap.data import shards
 
 # Tests train and evaluate the same small functions many times: compile each once per session
 # (and share the cache with the subprocesses the tests start).
@@ -19,15 +19,15 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 @pytest.fixture(scope="session")
 def tiny_shards(tmp_path_factory):
-    """{'train': dir, 'val': dir}: shard directories of the tiny SUMO dataset's splits."""
+    """{'train': dir, 'val': dir}: shard directories of the tiny SUMO dataset's splits, its
+    networks simulated by the shard pipeline's reader in this process."""
     root = tmp_path_factory.mktemp("tiny_sumo")
-    sumo.generate(TINY_SUMO, cache_dir=root, workers=1, progress=False)
     fields = dataclasses.asdict(TINY_SUMO)
     out = {}
     for split in ("train", "val"):
         out[split] = root / f"shards_{split}"
         shards.preprocess(
-            "sumo", str(root), out[split], options={"split": split, **fields}, workers=1,
+            "sumo", "", out[split], options={"split": split, **fields}, workers=1,
             progress=False,
         )  # fmt: skip
     return out

@@ -96,7 +96,7 @@ def lane_area(lanes, width_m: float = 3.5) -> shapely.Geometry:
     )
 
 
-# A SUMO dataset small enough to generate in seconds (tests/conftest.py, tests/test_sumo.py).
+# A SUMO dataset small enough to simulate in seconds (tests/conftest.py, tests/test_sumo.py).
 TINY_SUMO = sumo.SumoConfig(
     seed=3,
     num_train=60,

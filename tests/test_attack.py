@@ -356,15 +356,15 @@ def test_bad_input_names_the_argument():
 
 
 def sumo_scenes(count: int):
-    from sdwrap.data import sumo
+    from sdwrap.data.shards import MANIFEST_NAME, ShardReader
+    from sdwrap.training.data import shard_directory
 
-    if not (sumo.dataset_dir() / "manifest.json").exists():
-        pytest.skip("SUMO dataset not generated (python -m sdwrap.data.sumo)")
-    # Spread over the networks of the validation split.
-    chosen = itertools.islice(
-        sumo.iter_split("val", generate_missing=False), 0, 2000, 2000 // count
-    )
-    return [build_scene(s) for s in chosen]
+    folder = shard_directory("sumo:", "val")
+    if not (folder / MANIFEST_NAME).exists():
+        pytest.skip("the SUMO val shards are not cached (python experiments/train.py makes them)")
+    # Spread over the networks of the validation split; the records hold build_scene(s).
+    reader = ShardReader(folder)
+    return [reader[i].example.scene for i in range(0, min(2000, len(reader)), 2000 // count)]
 
 
 def check_pseudo_gt_on_perturbed_area(scene, attack):

@@ -160,7 +160,7 @@ def test_a_failing_pipeline_or_driver_leaves_no_dataset(beam_pipeline, data, tmp
 
 
 def test_what_the_beam_runner_refuses(beam_pipeline, tmp_path):
-    with pytest.raises(ValueError, match="read as one stream.*--runner=multiprocessing"):
+    with pytest.raises(ValueError, match="fixed size.*--runner=multiprocessing"):
         beam_pipeline.preprocess("sumo", "", tmp_path / "out")
     with pytest.raises(ValueError, match="max_scenarios.*--runner=multiprocessing"):
         beam_pipeline.preprocess("av2", str(AV2_SAMPLE.parent), tmp_path / "out", max_scenarios=2)

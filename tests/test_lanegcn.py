@@ -632,13 +632,14 @@ def test_sumo_scenes_fit_the_budgets_and_run(model, batched):
     the budgets of the small config, and the model runs on them (cropped to the test
     shapes, to reuse the compiled functions)."""
     from sdwrap.data import sumo
+    from sdwrap.data.shards import MANIFEST_NAME
+    from sdwrap.training.data import shard_directory
 
-    try:
-        scenarios = list(
-            itertools.islice(sumo.iter_split("val", generate_missing=False), 0, 200, 100)
-        )
-    except FileNotFoundError:
-        pytest.skip("the SUMO dataset is not generated (python -m sdwrap.data.sumo)")
+    if not (shard_directory("sumo:", "val") / MANIFEST_NAME).exists():
+        pytest.skip("the SUMO val shards are not cached (python experiments/train.py makes them)")
+    # Val scenes 0 and 100 of the default config, simulated again (their networks alone).
+    first = sumo.SumoConfig(num_train=0, num_val=101, num_test=0)
+    scenarios = list(itertools.islice(sumo.iter_split("val", first), 0, 101, 100))
     small = lg.lanegcn_model("small")  # the nearest 64 pieces of a default SceneConfig scene
     for scenario in scenarios:
         small.graph_fn(build_scene(scenario, SceneConfig()))  # raises if over budget

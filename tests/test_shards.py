@@ -478,29 +478,70 @@ def test_cli_on_the_av2_sample(tmp_path):
     assert_records_equal(record, av2_record())  # the workers built what this process builds
 
 
-def test_a_streamed_source_is_built_by_the_workers(tmp_path, monkeypatch):
-    """A source with parallel_units=False (like sumo): the parent reads, workers build."""
+def _generated_source(monkeypatch, size: int, broken: str = "") -> list[str]:
+    """A source like sumo: splits of `size` scenes from units read in order, each giving the
+    five hand-built scenes (labelled); unit `broken` raises. Returns the units it read."""
+    read = []
 
     def load(path, unit, options):
-        del path, unit, options
-        for k, name in enumerate(HAND_BUILT):
-            sc = HAND_BUILT[name]()
-            sc.scenario_id = f"{name}-{k}"
+        del path, options
+        read.append(unit)
+        if unit == broken:
+            raise ValueError("network failed (injected)")
+        for name, make in HAND_BUILT.items():
+            sc = make()
+            sc.scenario_id, sc.labels = f"{unit}-{name}", {"unit": unit, "k": len(read)}
             yield sc
-        raise ValueError("the stream broke after 5 scenarios")
 
-    fake = sources.Source("fake", "test", lambda path, options: ["all"], load, False)
+    fake = sources.Source(
+        "fake", "test", lambda path, options: [f"u{k}" for k in range(6)], load,
+        split_size=lambda options: size, needs_path=False,
+    )  # fmt: skip
     monkeypatch.setitem(sources.SOURCES, "fake", fake)
+    return read
+
+
+def test_a_fixed_size_split_reads_its_units_in_order_until_it_is_full(tmp_path, monkeypatch):
+    read = _generated_source(monkeypatch, size=12, broken="u1")
     manifest = shards.preprocess(
-        "fake", "x", tmp_path, scene_config=SMALL, workers=2, progress=False
+        "fake", "", tmp_path, scene_config=SMALL, workers=1, progress=False
     )
-    assert manifest["summary"]["written"] == 5
+    assert manifest["num_records"] == 12 and read == ["u0", "u1", "u2", "u3"]
+    assert manifest["summary"]["units"] == 4  # the units read, not the 6 listed
     assert manifest["summary"]["skipped"]["counts"] == {sources.READ_ERROR: 1}
-    assert manifest["summary"]["mix"] == {c: int(c in HAND_BUILT) for c in shards.CATEGORIES}
-    inline = hand_built_records(SMALL)
-    for got, want in zip(shards.ShardReader(tmp_path), inline, strict=True):
-        assert got.scenario_id.split("-")[0] == want.scenario_id.split("-")[0]
-        np.testing.assert_array_equal(got.example.scene.future_xy, want.example.scene.future_xy)
+    ids = [r.scenario_id for r in shards.ShardReader(tmp_path)]
+    assert ids[:5] == [f"u0-{n}" for n in HAND_BUILT] and ids[5:10] == [
+        f"u2-{n}" for n in HAND_BUILT
+    ]
+    assert ids[10:] == ["u3-straight", "u3-left_turn"]
+    # The labels a reader gives its scenarios are in the records (none: an empty mapping).
+    assert shards.ShardReader(tmp_path)[5].labels == {"unit": "u2", "k": 3}
+    assert hand_built_records()[0].labels == {}
+    # A smaller max_scenarios takes the first scenes of the split.
+    small = shards.preprocess(
+        "fake",
+        "",
+        tmp_path / "small",
+        scene_config=SMALL,
+        workers=1,
+        progress=False,
+        max_scenarios=3,
+    )
+    assert [r.scenario_id for r in shards.ShardReader(tmp_path / "small")] == ids[:3]
+    assert small["num_records"] == 3
+    with pytest.raises(ValueError, match="fixed size"):
+        shards.preprocess(
+            "fake", "", tmp_path / "s", progress=False, max_scenarios=3, sample_seed=0
+        )
+
+
+def test_a_fixed_size_split_its_units_cannot_fill_is_an_error(tmp_path, monkeypatch):
+    _generated_source(monkeypatch, size=40, broken="u0")
+    with pytest.raises(ValueError, match=r"25 of the split's 40 scenes from all its 6 units"):
+        shards.preprocess(
+            "fake", "", tmp_path / "out", scene_config=SMALL, workers=1, progress=False
+        )
+    assert not (tmp_path / "out").exists()
 
 
 def test_cached_records_are_the_ones_read_and_the_budget_holds(tiny_shards):

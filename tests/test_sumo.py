@@ -1,4 +1,4 @@
-"""The embedded SUMO dataset (`sdwrap.data.sumo`): a tiny generation run into `tmp_path`.
+"""The embedded SUMO dataset (`sdwrap.data.sumo`): a reader of the one shard pipeline.
 
 The tiny config simulates a handful of grid towns and intersections for 80 s each and keeps
 at most 40 TVs per network (60 train, 20 val, 20 test scenarios). Every scenario is 50 steps at
@@ -11,46 +11,70 @@ at most 40 TVs per network (60 train, 20 val, 20 test scenarios). Every scenario
 A junction's internal lanes are the turning paths that join the lanes of the streets:
 
     e1_0 ----> :n3_4_0 ----> e7_0        lane -> via internal lane -> lane
+
+Each network of a split is one unit of `shards.preprocess`, simulated when it is read; the
+split is full at `SumoConfig.size(split)` scenes.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
 
+import jax
 import numpy as np
 import pytest
 import shapely
 from roads import TINY_SUMO
 
 from sdwrap.centrelines import find_centrelines
-from sdwrap.data import sumo, sumo_networks
+from sdwrap.data import shards, sources, sumo, sumo_networks, sumo_selection
 from sdwrap.scene import AgentType, build_scene
 
 TINY = TINY_SUMO
 TH, TF = TINY.num_history, TINY.num_future
+FIELDS = dataclasses.asdict(TINY)
+
+
+def preprocess(split: str, out, config=TINY, workers: int = 1) -> dict:
+    options = {"split": split, **dataclasses.asdict(config)}
+    return shards.preprocess(
+        "sumo", "", out, options=options, workers=workers, progress=False, overwrite=True
+    )
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """(cache root, dataset folder, seconds taken) of the tiny config, generated once."""
-    root = tmp_path_factory.mktemp("sumo_cache")
-    began = time.perf_counter()
-    folder = sumo.generate(TINY, cache_dir=root, workers=1, progress=False)
-    return root, folder, time.perf_counter() - began
+def scenarios():
+    """{split: [Scenario]} of the tiny config, simulated in this process (`sumo.iter_split`)."""
+    return {split: list(sumo.iter_split(split, TINY)) for split in sumo.SPLITS}
 
 
 @pytest.fixture(scope="module")
-def scenarios(tiny):
-    root = tiny[0]
-    return {split: sumo.load_split(split, TINY, cache_dir=root) for split in sumo.SPLITS}
+def test_shards(tmp_path_factory):
+    """(directory, manifest) of the tiny config's test split, in one worker process."""
+    out = tmp_path_factory.mktemp("sumo_test_split")
+    return out, preprocess("test", out)
 
 
-def test_splits_have_the_configured_sizes_and_unique_ids(scenarios):
+def assert_same_records(a_dir, b_dir) -> None:
+    a, b = list(shards.ShardReader(a_dir)), list(shards.ShardReader(b_dir))
+    assert [r.scenario_id for r in a] == [r.scenario_id for r in b]
+    for x, y in zip(a, b, strict=True):
+        assert x.source == y.source and x.labels == y.labels
+        for u, v in zip(jax.tree.leaves(x.example), jax.tree.leaves(y.example), strict=True):
+            np.testing.assert_array_equal(u, v)
+
+
+def test_splits_have_the_configured_sizes_and_unique_ids(scenarios, tiny_shards, test_shards):
     for split in sumo.SPLITS:
         assert len(scenarios[split]) == TINY.size(split)
     ids = [s.scenario_id for split in sumo.SPLITS for s in scenarios[split]]
     assert len(set(ids)) == len(ids)
+    # The shard pipeline writes the same scenes, in the same order.
+    dirs = {**tiny_shards, "test": test_shards[0]}
+    for split, folder in dirs.items():
+        reader = shards.ShardReader(folder)
+        assert len(reader) == TINY.size(split)
+        assert [r.scenario_id for r in reader] == [s.scenario_id for s in scenarios[split]]
 
 
 def test_scenarios_have_50_steps_and_a_tv_tracked_and_moving_throughout(scenarios):
@@ -79,42 +103,22 @@ def test_tracks_carry_tracking_noise(scenarios):
     assert 0.15 < np.std(second) < 0.4
 
 
-def test_generation_is_deterministic_from_the_seed(tiny, scenarios, tmp_path):
-    """A second cache folder, built with two worker processes, holds identical scenarios."""
-    folder = sumo.generate(TINY, cache_dir=tmp_path, workers=2, progress=False)
-    assert folder.name == tiny[1].name
-    for split in sumo.SPLITS:
-        again = sumo.load_split(split, TINY, cache_dir=tmp_path)
-        assert [s.scenario_id for s in again] == [s.scenario_id for s in scenarios[split]]
-        for a, b in zip(again, scenarios[split], strict=True):
-            np.testing.assert_array_equal(a.tracks_xy, b.tracks_xy)
-            np.testing.assert_array_equal(a.tracks_valid, b.tracks_valid)
-            assert a.agent_ids == b.agent_ids
-            assert sorted(a.lanes) == sorted(b.lanes)
-            assert shapely.equals_exact(a.drivable_area, b.drivable_area, 0.0)
+def test_shards_do_not_depend_on_the_number_of_workers(tiny_shards, tmp_path):
+    """The val split built by two worker processes (each simulating networks) holds the
+    records the one-process build holds, byte for byte in every array and label."""
+    manifest = preprocess("val", tmp_path / "two", workers=2)
+    assert manifest["summary"]["workers"] == 2
+    assert_same_records(tiny_shards["val"], tmp_path / "two")
 
 
-def test_a_second_call_reuses_the_cache(tiny, monkeypatch):
-    root, folder, _ = tiny
-    stamps = {p: p.stat().st_mtime_ns for p in folder.rglob("*.npz")}
-
-    def no_simulation(task):
-        raise AssertionError("generate() simulated a network although the dataset is cached")
-
-    monkeypatch.setattr(sumo, "generate_network", no_simulation)
-    began = time.perf_counter()
-    assert sumo.generate(TINY, cache_dir=root, workers=1, progress=False) == folder
-    assert time.perf_counter() - began < 1.0
-    assert {p: p.stat().st_mtime_ns for p in folder.rglob("*.npz")} == stamps
-
-
-def test_a_changed_setting_rebuilds_into_a_new_folder(tiny, scenarios):
-    root, folder, _ = tiny
+def test_a_changed_setting_changes_the_cache_key_and_the_scenes(scenarios):
     noisier = dataclasses.replace(TINY, noise_white_m=0.3, num_val=0, num_test=0)
-    assert sumo.config_hash(noisier) != sumo.config_hash(TINY)
-    other = sumo.generate(noisier, cache_dir=root, workers=1, progress=False)
-    assert other != folder and (other / "manifest.json").exists()
-    rebuilt = sumo.load_split("train", noisier, cache_dir=root)
+    key = sources.SOURCES["sumo"].cache_key
+    assert key({"split": "train", **FIELDS}) != key(
+        {"split": "train", **dataclasses.asdict(noisier)}
+    )
+    assert key({"split": "train", **FIELDS}) == key({"split": "val", **FIELDS})
+    rebuilt = list(sumo.iter_split("train", noisier))
     assert len(rebuilt) == noisier.num_train
     # Same simulation and selection, different noise: the same TVs, moved a little.
     first, again = scenarios["train"][0], rebuilt[0]
@@ -123,17 +127,16 @@ def test_a_changed_setting_rebuilds_into_a_new_folder(tiny, scenarios):
     assert 0.0 < np.mean(offset) < 1.5
 
 
-def test_tv_future_waypoints_lie_on_the_drivable_area(tiny, scenarios):
+def test_tv_future_waypoints_lie_on_the_drivable_area(scenarios, tiny_shards):
     on = total = 0
     for split in sumo.SPLITS:
         for s in scenarios[split]:
-            future = s.tracks_xy[0, TH:]
-            on += int(np.sum(shapely.intersects_xy(s.drivable_area, future[:, 0], future[:, 1])))
+            on += int(shards.tv_future_on_road(s, TF).sum())
             total += TF
     assert on / total >= 0.99
-    result = sumo.summary(TINY, cache_dir=tiny[0], print_summary=False)
-    for split in sumo.SPLITS:
-        assert result[split]["on_road_share"] >= 0.99
+    for folder in tiny_shards.values():
+        on, total = shards.read_manifest(folder)["summary"]["tv_future_on_road"]
+        assert total == TF * len(shards.ShardReader(folder)) and on / total >= 0.99
 
 
 def test_lanes_include_internal_junction_lanes_with_successors(scenarios):
@@ -181,22 +184,61 @@ def test_find_centrelines_finds_a_centreline_for_most_tvs(scenarios):
     assert share >= 0.85
 
 
-def test_summary_reports_counts_mix_and_skip_reasons(tiny, capsys):
-    root, folder, seconds = tiny
-    result = sumo.summary(TINY, cache_dir=root)
-    printed = capsys.readouterr().out
-    assert "turning or curving" in printed and "skipped candidates" in printed
-    assert 0 < result["seconds"] <= seconds
-    for split in sumo.SPLITS:
-        r = result[split]
-        assert r["num_scenarios"] == TINY.size(split)
-        assert sum(r["mix"].values()) == r["num_scenarios"]
-        assert set(r["mix"]) == set(sumo.CATEGORIES)
-        assert 0.0 <= r["turning_share"] <= 1.0
-        assert r["skips"]["tv_not_tracked_all_steps"] > 0
-    labels = sumo.load_labels("train", TINY, cache_dir=root)
-    assert len(labels["category"]) == TINY.num_train
-    assert result["train"]["mix"]["turn"] == int(np.sum(labels["category"] == 0))
+def test_the_manifest_counts_the_unusable_candidates_and_the_records_carry_the_labels(
+    tiny_shards, scenarios
+):
+    manifest = shards.read_manifest(tiny_shards["train"])
+    summary = manifest["summary"]
+    assert summary["written"] == TINY.num_train
+    assert summary["skipped"]["counts"]["tv_not_tracked_all_steps"] > 0
+    assert set(summary["skipped"]["counts"]) <= {
+        "tv_not_tracked_all_steps", "tv_jump_or_teleport", "tv_not_moving", "road_ends_ahead",
+    }  # fmt: skip
+    assert 1 <= summary["units"] <= len(sumo.network_units({"split": "train", **FIELDS}))
+    records = list(shards.ShardReader(tiny_shards["train"]))
+    for record, scenario in zip(records, scenarios["train"], strict=True):
+        assert record.labels == scenario.labels
+        assert record.labels["selection_category"] in sumo.CATEGORIES
+        assert record.source == scenario.source and record.source.startswith("sumo:")
+        assert 0 < record.labels["current_time_s"] < TINY.warmup_s + TINY.sim_duration_s
+    mix = {c: sum(r.labels["selection_category"] == c for r in records) for c in sumo.CATEGORIES}
+    assert sum(mix.values()) == TINY.num_train and len([c for c in mix if mix[c]]) >= 2
+
+
+def test_a_failed_network_is_a_counted_skip_and_the_next_ones_fill_the_split(
+    scenarios, tmp_path, monkeypatch
+):
+    """Val network 0 fails in its simulation: a skip with its reason and error; the split still
+    has its size, from the networks after it, each scene as that network gives it."""
+    simulate, calls = sumo.simulate, []
+
+    def fail_first(*args):  # in this process: one worker, networks read in index order
+        calls.append(args)
+        if len(calls) == 1:
+            raise RuntimeError("sumo exited with code 1 (injected)")
+        return simulate(*args)
+
+    monkeypatch.setattr(sumo, "simulate", fail_first)
+    manifest = preprocess("val", tmp_path / "val")
+    skipped = manifest["summary"]["skipped"]
+    assert skipped["counts"]["network_failed_simulation"] == 1
+    (example,) = skipped["examples"]["network_failed_simulation"]
+    assert example.startswith("val/00000: ") and "injected" in example
+    ids = [r.scenario_id for r in shards.ShardReader(tmp_path / "val")]
+    assert len(ids) == TINY.num_val and not any("-val-00000-" in i for i in ids)
+    kept = {s.scenario_id for s in scenarios["val"] if "-val-00000-" not in s.scenario_id}
+    assert kept <= set(ids)  # the other networks' scenes are kept
+
+
+def test_a_split_its_networks_cannot_fill_is_an_error_and_leaves_nothing(tmp_path, monkeypatch):
+    def fail(*args):
+        raise OSError("no sumo binary (injected)")
+
+    monkeypatch.setattr(sumo, "simulate", fail)
+    config = dataclasses.replace(TINY, num_val=30)
+    with pytest.raises(ValueError, match=r"0 of the split's 30 scenes from all its \d+ units"):
+        preprocess("val", tmp_path / "out", config)
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("kind", sumo_networks.NETWORK_KINDS)
@@ -230,7 +272,7 @@ def test_selection_quota_gives_what_a_scarce_category_lacks_to_the_others():
     mix = dict(TINY.target_mix)
     available = {"turn": 3, "curve": 100, "lane_change": 100, "junction_straight": 0}
     available["straight"] = 100
-    quota = sumo._allocate(50, mix, available)
+    quota = sumo_selection.allocate(50, mix, available)
     assert sum(quota.values()) == 50
     assert quota["turn"] == 3 and quota["junction_straight"] == 0
     assert quota["straight"] > quota["lane_change"] >= quota["curve"] > 0
@@ -243,16 +285,16 @@ def test_config_rejects_an_unknown_network_kind():
 
 @pytest.mark.slow
 def test_a_medium_run_keeps_tvs_on_road_and_turning(tmp_path):
-    """All four kinds, 1,000 training scenarios: >= 99% of TV future waypoints on the drivable
-    area and a real sample's share of turning or curving TVs (the target mix's 13%, give or
-    take what a network lacks)."""
+    """All four kinds, 1,000 training scenarios through the shard pipeline: >= 99% of TV future
+    waypoints on the drivable area and a real sample's share of turning or curving TVs (the
+    target mix's 13%, give or take what a network lacks)."""
     config = sumo.SumoConfig(seed=1, num_train=1000, num_val=0, num_test=0)
-    result = sumo.summary(config, cache_dir=tmp_path, print_summary=True)
-    assert result["train"]["num_scenarios"] == 1000
-    assert result["train"]["on_road_share"] >= 0.99
-    assert 0.08 <= result["train"]["turning_share"] <= 0.3
-    found = [
-        not bool(find_centrelines(build_scene(s)).is_fallback)
-        for s in sumo.load_split("train", config, cache_dir=tmp_path)[::5]
-    ]
-    assert np.mean(found) >= 0.9
+    manifest = preprocess("train", tmp_path, config, workers=2)
+    print(shards.format_summary(manifest, tmp_path))
+    assert manifest["num_records"] == 1000
+    on, total = manifest["summary"]["tv_future_on_road"]
+    assert on / total >= 0.99
+    records = list(shards.ShardReader(tmp_path))
+    turning = [r.labels["selection_category"] in ("turn", "curve") for r in records]
+    assert 0.08 <= np.mean(turning) <= 0.3
+    assert np.mean([not bool(r.example.centrelines.is_fallback) for r in records]) >= 0.9

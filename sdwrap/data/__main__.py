@@ -6,6 +6,10 @@
 
 --source picks the reader (`sdwrap.data.sources`: av2, sumo, commonroad, av1, av2_sensor),
 --option passes reader options (e.g. --option=split=val for sumo, --option=num_history=20).
+The SUMO dataset needs no --path: `python -m sdwrap.data --source=sumo --option=split=val
+--output=OUT` simulates the networks of its val split in the workers and writes its
+`SumoConfig.size('val')` scenes (--option=num_val=200 and any other `SumoConfig` field change
+the config).
 The scene and centreline settings are the defaults of `SceneConfig` and `CentrelineConfig`;
 change them in code (`sdwrap.data.shards.preprocess`). Shards, manifest and summary format:
 `sdwrap.data.shards`. --runner=beam runs the same preprocessing as an Apache Beam pipeline
@@ -45,7 +49,7 @@ flags.mark_flag_as_required("output")
 def main(argv) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
-    if FLAGS.path is None and FLAGS.source != "sumo":
+    if FLAGS.path is None and sources.SOURCES[FLAGS.source].needs_path:
         raise app.UsageError(f"--path is required for --source={FLAGS.source}")
     try:
         options = dict(sources.parse_option(o) for o in FLAGS.option)

@@ -27,10 +27,10 @@ Differences from `shards.preprocess`: shard files hold the records of whole grou
 record counts vary (a group with skips writes fewer, a group with more than
 `records_per_shard` records writes more than one file); the summary says `runner`
 ('beam:DirectRunner'), and `workers` is the DirectRunner's `direct_num_workers` (0 for other
-runners, which choose their own). Sources without `parallel_units` (sumo, read as one stream)
-and `max_scenarios` (the first N scenes in unit order) are refused with a pointer to the default
-runner. Parallelism is at most the number of groups: for few units with many scenarios each,
-pass a smaller `units_per_group`.
+runners, which choose their own). Sources with fixed-size splits (`Source.split_size`: sumo,
+whose networks are read in order until the split is full) and `max_scenarios` (the first N
+scenes in unit order) are refused with a pointer to the default runner. Parallelism is at most
+the number of groups: for few units with many scenarios each, pass a smaller `units_per_group`.
 
 Failure. Any error of the pipeline or of the driver removes this run's shards and staging
 folder and writes no manifest (as `preprocess` does); a killed run leaves no manifest, and the
@@ -217,7 +217,7 @@ def preprocess(
       max_scenarios: must be 0; the default runner takes the first N scenes.
 
     Raises:
-      ValueError for a source without `parallel_units`, `max_scenarios`, or nothing usable;
+      ValueError for a source with fixed-size splits, `max_scenarios`, or nothing usable;
       FileExistsError, `SourceNotAvailable` as `shards.preprocess`; `PipelineFailed` if the
       pipeline did (a full disk, say). On any error this run's shards are removed and no
       manifest is written.
@@ -225,10 +225,11 @@ def preprocess(
     started = time.time()
     options = dict(options or {})
     sources.check_available(source)
-    if not sources.SOURCES[source].parallel_units:
+    if sources.SOURCES[source].split_size is not None:
         raise ValueError(
-            f"source {source!r} is read as one stream, which the Beam runner cannot split into "
-            f"units; use --runner={DEFAULT_RUNNER}"
+            f"source {source!r} has splits of a fixed size, read in unit order until full, "
+            f"which the Beam runner's independent groups cannot stop at; use "
+            f"--runner={DEFAULT_RUNNER}"
         )
     if max_scenarios:
         raise ValueError(

@@ -76,7 +76,6 @@ import concurrent.futures
 import contextlib
 import dataclasses
 import hashlib
-import itertools
 import json
 import math
 import multiprocessing
@@ -196,11 +195,14 @@ class Example:
 
 @dataclasses.dataclass(frozen=True)
 class Record:
-    """One record of a shard: the jittable `Example` plus its scenario id and source."""
+    """One record of a shard: the jittable `Example` plus its scenario id, source and the
+    labels its reader gave the scenario (`Scenario.labels`: str -> bool, int, float or str;
+    empty for most sources, the selection labels for sumo)."""
 
     example: Example
     scenario_id: str
     source: str = ""
+    labels: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,19 +256,20 @@ def _spec_mismatch(example: Example, spec: Mapping[str, tuple]) -> str | None:
 def encode_record(record: Record) -> bytes:
     """Serialise a `Record` (magic, CRC-32, msgpack payload; see the module docstring)."""
     ex = record.example
-    payload = serialization.msgpack_serialize(
-        {
-            "scenario_id": record.scenario_id,
-            "source": record.source,
-            "example": {
-                "scene": _fields(ex.scene),
-                "centrelines": _fields(ex.centrelines),
-                "category": np.asarray(ex.category, np.int32),
-                "tv_future_on_road": np.asarray(ex.tv_future_on_road, bool),
-                "mask": np.asarray(ex.mask, bool),
-            },
-        }
-    )
+    tree = {
+        "scenario_id": record.scenario_id,
+        "source": record.source,
+        "example": {
+            "scene": _fields(ex.scene),
+            "centrelines": _fields(ex.centrelines),
+            "category": np.asarray(ex.category, np.int32),
+            "tv_future_on_road": np.asarray(ex.tv_future_on_road, bool),
+            "mask": np.asarray(ex.mask, bool),
+        },
+    }
+    if record.labels:  # only then: the records of a source without labels stay as they were
+        tree["labels"] = dict(record.labels)
+    payload = serialization.msgpack_serialize(tree)
     return _MAGIC + zlib.crc32(payload).to_bytes(4, "little") + payload
 
 
@@ -287,7 +290,8 @@ def decode_record(data: bytes, where: str = "record") -> Record:
             tv_future_on_road=ex["tv_future_on_road"],
             mask=ex["mask"],
         )
-        return Record(example, str(tree["scenario_id"]), str(tree.get("source", "")))
+        labels = dict(tree.get("labels", {}))
+        return Record(example, str(tree["scenario_id"]), str(tree.get("source", "")), labels)
     except (KeyError, TypeError, ValueError) as error:
         raise ShardError(f"{where}: undecodable record ({error!r})") from error
 
@@ -414,7 +418,8 @@ def make_record(
         tv_future_on_road=on_road & np.asarray(scene.future_valid, bool)[0],
         mask=np.asarray(True),
     )
-    return Record(example, str(scenario.scenario_id), str(scenario.source))
+    labels = dict(scenario.labels or {})
+    return Record(example, str(scenario.scenario_id), str(scenario.source), labels)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -628,11 +633,10 @@ def _worker_settings(source: str, path: str, options: Mapping[str, Any], configs
 def _run_task(task: tuple, settings: Mapping[str, Any] | None = None) -> list[tuple]:
     """Run one task in a worker, returning its events in order.
 
-    A task is ('unit', unit, limit[, spread]): read a unit of the source in the worker, or
-    ('scenarios', [Scenario, ...], limit): scenarios the parent read. It stops after `limit`
-    records (0: no limit); with `spread` a unit's `limit` scenarios are spread evenly over all
-    of its scenarios instead of being its first ones (a sample of a long log, not its first
-    seconds). Events: ('skip', reason, where, message, count) for skipped
+    A task is ('unit', unit, limit[, spread]): read a unit of the source in the worker. It
+    stops after `limit` records (0: no limit); with `spread` a unit's `limit` scenarios are
+    spread evenly over all of its scenarios instead of being its first ones (a sample of a long
+    log, not its first seconds). Events: ('skip', reason, where, message, count) for skipped
     scenarios, and
     ('record', bytes, spec, category, on-road waypoints, valid waypoints, fallback).
 
@@ -644,18 +648,17 @@ def _run_task(task: tuple, settings: Mapping[str, Any] | None = None) -> list[tu
     `settings` (source, path, options, configs) default to this worker's `_init_worker` ones;
     the Beam runner passes its own (`sdwrap.data.beam_pipeline`).
     """
-    kind, payload, limit, *spread = task
+    kind, unit, limit, *spread = task
+    if kind != "unit":
+        raise ValueError(f"unknown task kind {kind!r}")
     cfg = _WORKER if settings is None else settings
     events: list[tuple] = []
-    if kind == "unit":
-        skips = _EventSkips(events)
-        scenarios = sources.load_unit(cfg["source"], cfg["path"], payload, skips, **cfg["options"])
-        if limit and spread and spread[0]:
-            # Reading a unit is cheap beside building its scenes: build only the chosen ones.
-            scenarios = list(scenarios)
-            scenarios = [scenarios[i] for i in spread_indices(len(scenarios), limit)]
-    else:
-        scenarios = payload
+    skips = _EventSkips(events)
+    scenarios = sources.load_unit(cfg["source"], cfg["path"], unit, skips, **cfg["options"])
+    if limit and spread and spread[0]:
+        # Reading a unit is cheap beside building its scenes: build only the chosen ones.
+        scenarios = list(scenarios)
+        scenarios = [scenarios[i] for i in spread_indices(len(scenarios), limit)]
     written = 0
     for scenario in scenarios:
         if limit and written >= limit:
@@ -669,7 +672,7 @@ def _run_task(task: tuple, settings: Mapping[str, Any] | None = None) -> list[tu
             events.append(("skip", error.reason, sid, str(error.__cause__), 1))
             continue
         except Exception as error:  # e.g. a shapely GEOSException: a skip, not the end of the run
-            where = f"{payload} (scenario {sid})" if kind == "unit" else sid
+            where = f"{unit} (scenario {sid})"
             message = sources.describe_error(error)
             events.append(("skip", sources.UNEXPECTED_ERROR, where, message, 1))
             continue
@@ -933,7 +936,10 @@ def preprocess(
       workers: worker processes (<= 1: in this process). The shards do not depend on it:
         results are written in the order of the units.
       max_scenarios: stop after writing this many scenes (0: all). The skips met on the way are
-        counted, including all those a reader reported for a unit it was stopped in.
+        counted, including all those a reader reported for a unit it was stopped in. A source
+        with fixed-size splits (`Source.split_size`: sumo) stops at its split's size (or
+        `max_scenarios` if smaller), its units read in order; if they run out first, that is
+        a ValueError, and the manifest's `units` counts the units read.
       sample_seed: with `max_scenarios`, draw the scenes across the units instead of taking
         the first ones (`sampled_units`: units in a shuffled order, an equal share of each,
         spread over its length), building only those; None: the first `max_scenarios`.
@@ -957,10 +963,18 @@ def preprocess(
     options = dict(options or {})
     sources.check_available(source)
     src = sources.SOURCES[source]
+    limit = int(max_scenarios)
+    size = src.split_size(options) if src.split_size else None
+    if size is not None:
+        # A generated split: its networks in order until it has its size.
+        if units is not None or sample_seed is not None:
+            raise ValueError(
+                f"source {source!r} generates splits of a fixed size; it takes no `units` or "
+                "`sample_seed` (its first max_scenarios scenes are the sample)"
+            )
+        limit = min(limit, size) if limit else size
     if units is None:
         units = sources.list_units(source, path, **options)
-    elif not src.parallel_units:
-        raise ValueError(f"source {source!r} is read as one stream; it cannot take `units`")
     units = list(units)
     out = Path(output)
     with _removed_if_failed(out):
@@ -968,46 +982,49 @@ def preprocess(
         configs = (scene_config, centreline_config, mix_config)
         settings = _worker_settings(source, path, options, configs)
         skips = sources.SkipCounter()
-        limit = int(max_scenarios)
         sample = None
 
-        if src.parallel_units and limit and sample_seed is not None:
+        if limit and sample_seed is not None:
             units, share = sampled_units(units, limit, sample_seed)
             sample = {"seed": sample_seed, "per_unit": share}
             tasks = (("unit", unit, share, True) for unit in units)
-            total, unit_name = len(units), "unit"
-        elif src.parallel_units:
+        else:
             tasks = (("unit", unit, limit) for unit in units)
+        if size is None:
             total, unit_name = len(units), "unit"
         else:
-            # The parent streams the scenarios and sends chunks of them to the workers.
-            stream = sources.iter_scenarios(source, path, skips, **options)
-            chunks = iter(lambda: list(itertools.islice(stream, 16)), [])
-            tasks = (("scenarios", chunk, limit) for chunk in chunks)
-            total, unit_name = (limit or None), "scenario"
+            total, unit_name = limit, "scene"
 
         bar = tqdm(total=total, desc=f"preprocess {source}", unit=unit_name, disable=not progress)
         # The bar is closed first, so that an error message starts on a line of its own; the
         # manifest is written inside the block, so that an error there deletes the shards too.
         with bar, ShardWriter(out, records_per_shard) as writer:
             tally = _Tally(writer, skips)
+            done = 0
             for done, events in enumerate(_ordered_results(tasks, workers, settings), 1):
                 for event in events:
                     if limit and tally.written >= limit:
                         break
                     tally.take(event)
-                bar.update(1 if src.parallel_units else len(events))
+                bar.update(1 if size is None else tally.written - bar.n)
                 bar.set_postfix(written=tally.written, skipped=skips.total, refresh=False)
                 # The share of the run done, for the space a `NoSpaceError` says the run needs.
                 writer.progress = max(
                     tally.written / limit if limit else 0.0,
-                    done / len(units) if src.parallel_units and units else 0.0,
+                    done / len(units) if size is None and units else 0.0,
                 )
                 if limit and tally.written >= limit:
                     break
+            if size is not None and tally.written < limit:
+                raise ValueError(
+                    f"{source} {options.get('split', '')}: {tally.written} of the split's "
+                    f"{limit} scenes from all its {len(units)} units; skipped {skips.format()}; "
+                    f"first errors: {json.dumps(skips.examples)[:2000]}"
+                )
             writer.close()
             manifest = tally.manifest(
-                source=source, path=path, options=options, configs=configs, units=len(units),
+                source=source, path=path, options=options, configs=configs,
+                units=len(units) if size is None else done,
                 workers=workers, started=started, sample=sample,
             )  # fmt: skip
             _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
@@ -1277,7 +1294,7 @@ class _PadTo:
         record = self.parent[min(int(index), self.length - 1)]
         if index < self.length:
             return record
-        return Record(record.example.replace(mask=np.asarray(False)), "", record.source)
+        return Record(record.example.replace(mask=np.asarray(False)), "", record.source, {})
 
 
 def pad_to_multiple(ds, batch_size: int):

@@ -6,9 +6,10 @@ evaluation) calls `iter_scenarios(source, path, **options)`.
 Sources and what `path` is:
   av2         a directory of Argoverse 2 motion-forecasting scenario folders, or one folder
               (`sdwrap.data.av2.load_scenario`; options: num_history, num_future).
-  sumo        the cache root of the SUMO-simulated default dataset ('' for the default root;
-              `sdwrap.data.sumo.iter_split`; options: split (default 'train') and any
-              `SumoConfig` field, e.g. seed, num_train).
+  sumo        the SUMO-simulated default dataset; no path (''). Options: split (default
+              'train') and any `SumoConfig` field, e.g. seed, num_train. Its units are the
+              networks of the split, each simulated when read (`sdwrap.data.sumo.load_network`);
+              a split has exactly `SumoConfig.size(split)` scenes (`Source.split_size`).
   commonroad  a CommonRoad scenario XML file or a directory of them
               (`sdwrap.data.commonroad.load_scenarios(xml_path) -> ReadResult`).
   av1         an Argoverse 1 forecasting CSV file or a directory of them (searched
@@ -22,8 +23,9 @@ Sources and what `path` is:
 The readers of sumo, commonroad, av1 and av2_sensor are imported lazily when the source is
 first used; if the module or its entry point is missing, `SourceNotAvailable` says so.
 
-Work units: a source lists its units (one scenario folder, XML file, CSV file or log) and
-loads each separately, so `sdwrap.data.shards.preprocess` can hand units to worker processes.
+Work units: a source lists its units (one scenario folder, XML file, CSV file, log or
+simulated network) and loads each separately, so `sdwrap.data.shards.preprocess` can hand
+units to worker processes.
 A reader that raises `ValueError` for a unit makes it a counted and logged skip (`SkipCounter`),
 never a silent drop; skips a reader reports itself (a `ReadResult`'s `skipped`) are counted too.
 Any other exception of one unit (a shapely `GEOSException`, a `TypeError` on a malformed field,
@@ -199,21 +201,26 @@ class Source:
 
     units: (path, options) -> the work units (paths as str), in a fixed order.
     load: (path, unit, options) -> `ReadResult`, or an iterable of `Scenario`s (streamed).
-    parallel_units: True when units are cheap to hand to worker processes (one file or folder
-      each); False for a source whose single unit streams many scenarios (sumo), where the
-      parent reads and the workers build scenes.
     plausible_only: skip the scenarios that fail `implausible` (the readers of recorded data
       files; not the simulated sumo data, nor scenarios built in code).
     unit_hint: what one unit looks like on disk, for the error when a path holds none.
+    split_size: options -> the number of scenes of the split they name, for a generated source
+      whose splits have a fixed size (sumo): its units are read in order until it has that
+      many; None for a dataset of files, read whole.
+    cache_key: options -> what a generated source's scenes depend on besides its units (the
+      generator's config and version), for the key of the shard cache; None: nothing.
+    needs_path: False for a source that reads no files (sumo).
     """
 
     name: str
     description: str
     units: Callable[[str, Mapping[str, Any]], list[str]]
     load: Callable[[str, str, Mapping[str, Any]], ReadResult | Iterable[Scenario]]
-    parallel_units: bool = True
     plausible_only: bool = False
     unit_hint: str = ""
+    split_size: Callable[[Mapping[str, Any]], int] | None = None
+    cache_key: Callable[[Mapping[str, Any]], Any] | None = None
+    needs_path: bool = True
 
 
 # ----------------------------------------------------------------------------------------------
@@ -246,7 +253,7 @@ def _reader(source: str, module: str, *functions: str) -> Callable:
 
 
 _LAZY_ENTRY_POINTS = {
-    "sumo": ("sumo", ("iter_split",)),
+    "sumo": ("sumo", ("load_network",)),
     "commonroad": ("commonroad", ("load_scenarios",)),
     "av1": ("av1", ("load_sequence",)),
     "av2_sensor": ("av2_sensor", ("load_log",)),
@@ -363,22 +370,17 @@ def _lazy_load(source: str) -> Callable:
     return load
 
 
-def _sumo_units(path: str, options: Mapping[str, Any]) -> list[str]:
-    del path
-    return [str(options.get("split", "train"))]
+def _sumo(function: str) -> Callable:
+    """`sdwrap.data.sumo.<function>(options)`, imported when the source is first used."""
 
+    def call(*args):
+        _entry_point("sumo")  # SourceNotAvailable if the module is missing
+        from sdwrap.data import sumo
 
-def _sumo_load(path: str, unit: str, options: Mapping[str, Any]):
-    """The split `unit` of the SUMO dataset under cache root `path` (generated if missing)."""
-    iter_split = _entry_point("sumo")
-    from sdwrap.data.sumo import SumoConfig  # present when iter_split is
+        return getattr(sumo, function)(args[-1])
 
-    fields = {k: v for k, v in options.items() if k != "split"}
-    try:
-        config = SumoConfig(**fields)
-    except TypeError as error:
-        raise ValueError(f"sumo options {sorted(fields)}: {error}") from None
-    return iter_split(unit, config, path or None)
+    call.__name__ = f"_sumo_{function}"
+    return call
 
 
 SOURCES: dict[str, Source] = {
@@ -394,10 +396,13 @@ SOURCES: dict[str, Source] = {
         ),
         Source(
             "sumo",
-            "SUMO-simulated default dataset (path: cache root)",
-            _sumo_units,
-            _sumo_load,
-            parallel_units=False,
+            "SUMO-simulated default dataset (no path; simulated on first use)",
+            _sumo("network_units"),
+            _lazy_load("sumo"),
+            unit_hint="a simulated network, <split>/<index>; is the split empty?",
+            split_size=_sumo("split_size"),
+            cache_key=_sumo("cache_key"),
+            needs_path=False,
         ),
         Source(
             "commonroad",
@@ -454,7 +459,7 @@ def check_available(source: str) -> None:
 def list_units(source: str, path: str, **options) -> list[str]:
     """The work units of `path` for `source`, in a fixed (sorted) order."""
     src = _get(source)
-    if not path and src.name != "sumo":
+    if not path and src.needs_path:
         raise ValueError(f"source {source!r} needs a path")
     units = src.units(path or "", options)
     if not units:
@@ -611,8 +616,17 @@ class ScenarioStream(Iterator[Scenario]):
         self._iterator = self._generate()
 
     def _generate(self) -> Iterator[Scenario]:
+        src = _get(self.source)
+        size = src.split_size(self._options) if src.split_size else None
+        count = 0
         for unit in self.units:
-            yield from load_unit(self.source, self.path, unit, self.skips, **self._options)
+            if size is not None and count >= size:
+                return
+            for scenario in load_unit(self.source, self.path, unit, self.skips, **self._options):
+                if size is not None and count >= size:
+                    return
+                count += 1
+                yield scenario
 
     def __next__(self) -> Scenario:
         return next(self._iterator)

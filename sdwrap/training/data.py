@@ -53,9 +53,9 @@ def parse_data(data: str) -> tuple[str, str]:
 
 def _split_source(source: str, path: str, split: str, split_config: SplitConfig):
     """(path to read, units to read or None for all, a line saying what the split holds)."""
-    if source == "sumo":  # the generator makes its own splits
+    if sources.SOURCES[source].split_size is not None:  # the generator makes its own splits
         if split not in splits.SPLITS[:2]:
-            raise ValueError(f"split {split!r}: the SUMO dataset has 'train' and 'val'")
+            raise ValueError(f"split {split!r}: the {source} dataset has 'train' and 'val'")
         return path, None, None
     if split == splits.WHOLE:
         return path, None, None
@@ -81,6 +81,12 @@ def _split_source(source: str, path: str, split: str, split_config: SplitConfig)
     return path, chosen[split], line
 
 
+def source_options(source: str, split: str) -> dict[str, Any]:
+    """The reader options of a split: {'split': split} for a source that generates its splits
+    (sumo), else none (the split is a folder or a set of units)."""
+    return {"split": split} if sources.SOURCES[source].split_size is not None else {}
+
+
 def shard_directory(
     data: str,
     split: str = "train",
@@ -93,20 +99,19 @@ def shard_directory(
 ) -> Path:
     """Where `prepared_shards` caches `data` ('SOURCE:PATH'). The key covers the source, path,
     split (and how it is drawn), `max_scenarios` (and the seed of its sample), the shard config
-    hash and, for the generated
-    SUMO data, the generator's own hash (`sumo.config_hash`: its config, `GENERATOR_VERSION` and
-    the SUMO version), so a changed setting or generator gives a new directory."""
+    hash and, for a generated source, what its scenes depend on (`Source.cache_key`: for sumo
+    the `SumoConfig`, `GENERATOR_VERSION` and the SUMO version), so a changed setting or
+    generator gives a new directory."""
     source, path = parse_data(data)
     config_hash = shards.config_hash(scene_config, centreline_config, shards.MixConfig())
     key = [source, str(Path(path).resolve()) if path else "", {"split": split}, max_scenarios]
     if max_scenarios and sample_seed is not None:
         key.append({"sample_seed": sample_seed})
     key.append(config_hash)
-    if source == "sumo":
-        from sdwrap.data import sumo  # SUMO is only needed for the generated source
-
+    src = sources.SOURCES[source]
+    if src.cache_key is not None:
         # Without it, shards built by an older generator would be served after a change.
-        key.append(sumo.config_hash(sumo.SumoConfig()))
+        key.append(src.cache_key(source_options(source, split)))
     elif split in splits.SPLITS:
         key.append(dataclasses.asdict(split_config))
     digest = hashlib.sha256(json.dumps(key).encode()).hexdigest()[:16]
@@ -138,7 +143,7 @@ def prepared_shards(
     """
     source, path = parse_data(data)
     read_path, units, line = _split_source(source, path, split, split_config)
-    options = {"split": split} if source == "sumo" else {}
+    options = source_options(source, split)
     directory = shard_directory(
         data, split, scene_config=scene_config, centreline_config=centreline_config,
         max_scenarios=max_scenarios, split_config=split_config, sample_seed=sample_seed,
@@ -175,10 +180,10 @@ def evaluation_shards(
 ) -> Path:
     """The shards a benchmark evaluates `max_scenes` scenes of (0: all) from. A source read in
     units (files, logs) gets a sample drawn across them by `sample_seed`, and only that sample
-    is preprocessed; a streamed source (the generated SUMO data, cached whole once) is
+    is preprocessed; a generated source with fixed-size splits (sumo, cached whole once) is
     prepared whole and the benchmark takes its first `max_scenes`."""
     source, _ = parse_data(data)
-    if not max_scenes or not sources.SOURCES[source].parallel_units:
+    if not max_scenes or sources.SOURCES[source].split_size is not None:
         return prepared_shards(data, split, progress=progress)
     return prepared_shards(
         data, split, max_scenarios=max_scenes, sample_seed=sample_seed, progress=progress
