@@ -28,8 +28,9 @@ from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
 from sdwrap.disk import NoSpaceError
-from sdwrap.evaluate import BASELINES, evaluate_baseline
+from sdwrap.evaluate import BASELINES, evaluate_baseline, evaluate_baseline_records
 from sdwrap.training import CheckpointError, distributed
+from sdwrap.training.data import prepared_shards
 from sdwrap.training.lock import WorkdirLocked
 
 FLAGS = flags.FLAGS
@@ -49,8 +50,8 @@ flags.DEFINE_enum(
 flags.DEFINE_string(
     "data",
     "sumo:",
-    "data source, SOURCE:PATH: sumo: (the embedded default, generated and cached on first use; "
-    f"PATH is the cache root), av2:DIR (e.g. av2:{_SHARED_AV2}), commonroad:DIR, ...; the "
+    "data source, SOURCE:PATH: sumo: (the embedded default, simulated into cached shards on "
+    f"first use; no PATH), av2:DIR (e.g. av2:{_SHARED_AV2}), commonroad:DIR, ...; the "
     "sources: " + sources.describe_sources(),
 )
 flags.DEFINE_string("split", "val", "split of the embedded SUMO dataset to evaluate on")
@@ -149,6 +150,11 @@ def main(argv):
         except (WorkdirLocked, NoSpaceError, CheckpointError) as error:
             # Said in full by the message; a traceback would only bury it.
             raise SystemExit(f"error: {error}") from None
+    elif sources.SOURCES[FLAGS.data.partition(":")[0]].split_size is not None:
+        # A generated dataset (sumo): its cached shards, built on first use, hold the scenes.
+        reader = ShardReader(prepared_shards(FLAGS.data, FLAGS.split))
+        records = itertools.islice(reader, FLAGS.max_scenarios or None)
+        summary = evaluate_baseline_records(FLAGS.model, records, batch_size=FLAGS.batch_size or 32)
     else:
         scenarios = load(FLAGS.data)
         if FLAGS.max_scenarios:

@@ -51,26 +51,47 @@ def evaluate_baseline(
     Scenarios that cannot be turned into a scene (validation errors) are skipped and counted in
     the result's 'skipped' entry, never dropped silently.
     """
-    step = _baseline_step(model)
-    rows, skipped, fallbacks = [], 0, 0
+    skipped = 0
 
     def scenes():
         nonlocal skipped
         for scenario in scenarios:
             try:
-                yield build_scene(scenario, scene_config)
+                scene = build_scene(scenario, scene_config)
             except ValueError as error:
                 skipped += 1
                 tqdm.write(f"skipped {scenario.scenario_id}: {error}")
+                continue
+            yield scene, find_centrelines(scene, centreline_config)
 
+    summary = _evaluate(model, scenes(), batch_size, progress)
+    summary["skipped"] = float(skipped)
+    return summary
+
+
+def evaluate_baseline_records(
+    model: str, records: Iterable, *, batch_size: int = 32, progress: bool = True
+) -> dict[str, float]:
+    """`evaluate_baseline` over shard records (`sdwrap.data.shards.Record`), whose scenes and
+    centrelines were built when the shards were: the cached SUMO splits, say."""
+    pairs = ((r.example.scene, r.example.centrelines) for r in records)
+    summary = _evaluate(model, pairs, batch_size, progress)
+    summary["skipped"] = 0.0
+    return summary
+
+
+def _evaluate(model: str, pairs, batch_size: int, progress: bool) -> dict[str, float]:
+    """Metrics over (scene, centrelines) pairs, in batches padded to `batch_size`."""
+    step = _baseline_step(model)
+    rows, fallbacks = [], 0
     bar = tqdm(desc=f"evaluate {model}", unit="scene", disable=not progress)
-    stream = scenes()
+    stream = iter(pairs)
     for batch in iter(lambda: list(itertools.islice(stream, batch_size)), []):
         count = len(batch)
         padded = batch + [batch[-1]] * (batch_size - count)
-        lines = [find_centrelines(s, centreline_config) for s in padded]
+        lines = [c for _, c in padded]
         fallbacks += sum(bool(c.is_fallback) for c in lines[:count])
-        stacked = stack_scenes(padded)
+        stacked = stack_scenes([s for s, _ in padded])
         xy = np.stack([c.xy for c in lines])
         point_mask = np.stack([c.point_mask for c in lines])
         mask = np.stack([c.mask for c in lines])
@@ -82,6 +103,5 @@ def evaluate_baseline(
         raise ValueError("no usable scenario to evaluate")
     merged = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     summary = metrics.summarise(merged)
-    summary["skipped"] = float(skipped)
     summary["centreline_fallbacks"] = float(fallbacks)
     return summary

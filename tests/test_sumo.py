@@ -298,3 +298,17 @@ def test_a_medium_run_keeps_tvs_on_road_and_turning(tmp_path):
     turning = [r.labels["selection_category"] in ("turn", "curve") for r in records]
     assert 0.08 <= np.mean(turning) <= 0.3
     assert np.mean([not bool(r.example.centrelines.is_fallback) for r in records]) >= 0.9
+
+
+def test_the_baselines_on_the_cached_records_score_as_on_the_scenarios(scenarios, tiny_shards):
+    """`experiments/train.py --model=ca_sd` on sumo reads the cached val shards: the same
+    metrics as building every scene and its centrelines from the simulated scenarios."""
+    from sdwrap.evaluate import evaluate_baseline, evaluate_baseline_records
+
+    records = shards.ShardReader(tiny_shards["val"])
+    for model in ("ca", "ca_sd"):
+        want = evaluate_baseline(model, scenarios["val"], batch_size=8, progress=False)
+        got = evaluate_baseline_records(model, records, batch_size=8, progress=False)
+        assert got.keys() == want.keys() and want["num_scenes"] == TINY.num_val
+        for key in want:
+            np.testing.assert_allclose(got[key], want[key], rtol=1e-6, err_msg=key)
