@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from roads import AV2_SAMPLE
 
-from sdwrap.data import shards, sources
+from sdwrap.data import shard_writer, shards, sources
 
 REPO = Path(__file__).resolve().parents[1]
 GOOD = ("unit_0", "unit_1", "unit_3", "unit_4")
@@ -144,17 +144,17 @@ def test_a_failing_pipeline_or_driver_leaves_no_dataset(beam_pipeline, data, tmp
     assert len(calls) == 2 and list(out.iterdir()) == []
 
     monkeypatch.setattr(shards.ShardWriter, "_finish", finish)
-    write = shards._atomic_write_text
+    write = shard_writer._atomic_write_text
 
     def failing_manifest(path, text):  # after the shards were moved into `out`
         assert sorted(out.glob("scenes-*.array_record"))
         raise OSError(f"simulated error writing {path}")
 
-    monkeypatch.setattr(shards, "_atomic_write_text", failing_manifest)
+    monkeypatch.setattr(shard_writer, "_atomic_write_text", failing_manifest)
     with pytest.raises(OSError, match="simulated error writing"):
         beam_pipeline.preprocess("av2", str(data), out, units_per_group=2)
     assert list(out.iterdir()) == []
-    monkeypatch.setattr(shards, "_atomic_write_text", write)
+    monkeypatch.setattr(shard_writer, "_atomic_write_text", write)
     with pytest.raises(shards.ShardError, match="no manifest"):
         shards.ShardReader(out)
 

@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 import pytest
 from roads import AV2_SAMPLE, SHARED_DATA
 
-from sdwrap.data import shards, sources
+from sdwrap.data import labels, shards, sources
 from sdwrap.scene import SceneConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -496,7 +496,7 @@ def test_an_unexpected_error_building_a_scene_is_a_skip(tmp_path, monkeypatch):
             raise shapely.errors.GEOSException("IllegalArgumentException: point array must ...")
         return real(scenario, num_future)
 
-    monkeypatch.setattr(shards, "tv_future_on_road", on_road)
+    monkeypatch.setattr(labels, "tv_future_on_road", on_road)
     manifest = shards.preprocess("av2", path, tmp_path / "out", workers=1, progress=False)
     assert sorted(written_ids(tmp_path / "out")) == sorted(GOOD)
     skipped = manifest["summary"]["skipped"]

@@ -18,7 +18,7 @@ import pytest
 from array_record.python import array_record_module
 from test_shards import HAND_BUILT, SMALL, hand_built_records
 
-from sdwrap.data import shards, sources
+from sdwrap.data import shard_writer, shards, sources
 from sdwrap.training import data as training_data
 
 REPO = Path(__file__).resolve().parents[1]
@@ -115,7 +115,7 @@ def test_enospc_in_fsync_leaves_nothing(tmp_path, monkeypatch, records, fail_at)
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         real_fsync(fd)
 
-    monkeypatch.setattr(shards.os, "fsync", fsync)
+    monkeypatch.setattr(shard_writer.os, "fsync", fsync)
     with pytest.raises(shards.NoSpaceError) as caught:
         shards.write_shards(records, tmp_path, scene_config=SMALL, records_per_shard=10)
     assert re.match(no_space_pattern(tmp_path), str(caught.value)), str(caught.value)
@@ -209,7 +209,7 @@ def test_an_edited_manifest_is_refused(tmp_path, records):
         shards.ShardReader(tmp_path)
 
     # Listed twice with a matching checksum (recomputed by hand, say): still refused.
-    doubled["checksum"] = shards._manifest_checksum(doubled)
+    doubled["checksum"] = shard_writer._manifest_checksum(doubled)
     path.write_text(json.dumps(doubled, indent=1))
     with pytest.raises(shards.ShardError, match=r"manifest.json: shard\(s\) listed more than once: "
                        r"scenes-00000.array_record; delete .* to rebuild it$"):  # fmt: skip

@@ -35,7 +35,7 @@ from roads import (
     then_straight,
 )
 
-from sdwrap.data import shards, sources
+from sdwrap.data import pipeline, shards, sources
 from sdwrap.data.av2 import load_scenario
 from sdwrap.scene import Lane, SceneConfig
 
@@ -437,8 +437,8 @@ def test_a_sample_is_drawn_across_units_and_only_it_is_built(tmp_path, monkeypat
     )
     built = []
     make_record = shards.make_record
-    monkeypatch.setattr(
-        shards, "make_record", lambda sc, *a: built.append(sc.scenario_id) or make_record(sc, *a)
+    monkeypatch.setattr(  # where the pipeline's workers (here: this process) call it
+        pipeline, "make_record", lambda sc, *a: built.append(sc.scenario_id) or make_record(sc, *a)
     )
     manifest = shards.preprocess(
         "fake", "x", tmp_path / "s0", scene_config=SMALL, workers=1, max_scenarios=8,

@@ -10,7 +10,7 @@ Pipeline. The driver lists the units (`sources.list_units`), writes the list int
 folder inside the output and cuts it into shard groups of `units_per_group` consecutive units
 (group g holds units g*n .. g*n+n-1). The group indices are reshuffled, so that a runner spreads
 them over its workers, and each group is one DoFn call: it converts its units one after the
-other with `shards._run_task` (the multiprocessing path's per-unit function, so a bad unit or
+other with `pipeline._run_task` (the multiprocessing path's per-unit function, so a bad unit or
 scenario is the same counted skip with its reason) and streams the records into a
 `shards.ShardWriter` in a staging folder of its own (temporary name, fsync, SHA-256, rename;
 more than one shard file if the group has more than `records_per_shard` records). No record
@@ -59,7 +59,7 @@ from types import SimpleNamespace
 from typing import Any
 
 from sdwrap.centrelines import CentrelineConfig
-from sdwrap.data import shards, sources
+from sdwrap.data import pipeline, shard_writer, shards, sources
 from sdwrap.scene import SceneConfig
 
 INSTALL = "pip install -e '.[beam]'"
@@ -116,9 +116,9 @@ class _WriteGroup(beam.DoFn):
         folder = Path(self.staging) / f"group-{index:06d}-{uuid.uuid4().hex[:8]}"
         # ShardWriter deletes this attempt's files if anything below raises.
         with shards.ShardWriter(folder, self.records_per_shard) as writer:
-            tally = shards._Tally(writer, sources.SkipCounter())
+            tally = shard_writer._Tally(writer, sources.SkipCounter())
             for done, unit in enumerate(units, 1):
-                for event in shards._run_task(("unit", unit, 0), self.settings):
+                for event in pipeline._run_task(("unit", unit, 0), self.settings):
                     tally.take(event)
                 writer.progress = done / len(units)  # for the space a NoSpaceError names
             writer.close()
@@ -169,11 +169,13 @@ def _read_tallies(staging: Path, groups: list) -> list[dict]:
     return [tallies[g] for g, _ in groups]
 
 
-def _gather(out: Path, staging: Path, groups: list, tallies: list, moved: list) -> shards._Tally:
+def _gather(
+    out: Path, staging: Path, groups: list, tallies: list, moved: list
+) -> shard_writer._Tally:
     """Rename the groups' shards into `out` as one numbered sequence and merge their tallies,
     both in group order; `moved` lists the renamed files as it goes, for the caller's cleanup."""
     # `_Tally.manifest` reads the shard entries from `writer.shards`; nothing is written here.
-    merged = shards._Tally(SimpleNamespace(shards=[]), sources.SkipCounter())
+    merged = shard_writer._Tally(SimpleNamespace(shards=[]), sources.SkipCounter())
     for (index, units), tally in zip(groups, tallies, strict=True):
         merged.absorb(tally, where=f"shard group {index} ({units[0]} .. {units[-1]})")
         for entry in tally["shards"]:
@@ -242,10 +244,10 @@ def preprocess(
     pipeline_options = PipelineOptions(shlex.split(beam_options))
     runner, workers = _runner_and_workers(pipeline_options)
     configs = (scene_config, centreline_config, mix_config)
-    settings = shards._worker_settings(source, path, options, configs)
+    settings = pipeline._worker_settings(source, path, options, configs)
     out = Path(output)
-    with shards._removed_if_failed(out):
-        manifest_path = shards._prepare_output(out, overwrite)
+    with shard_writer._removed_if_failed(out):
+        manifest_path = shard_writer._prepare_output(out, overwrite)
         _remove_staging(out)
         staging = out / f"{STAGING_PREFIX}{uuid.uuid4().hex[:12]}"
         write = _WriteGroup(settings, str(staging), per_group, records_per_shard)
@@ -265,7 +267,7 @@ def preprocess(
                 source=source, path=path, options=options, configs=configs, units=len(units),
                 workers=workers, started=started, runner=f"beam:{runner}",
             )  # fmt: skip
-            shards._atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
+            shard_writer._atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
         except BaseException:
             for shard in moved:  # the manifest is not written: no shard of this run stays
                 shard.unlink(missing_ok=True)
