@@ -37,6 +37,9 @@ class ModelBatch:
 
 
 def cache_root() -> Path:
+    """The one cache root of sdwrap: `$SDWRAP_CACHE`, else `~/.cache/sdwrap`. It holds the
+    shard caches of `prepared_shards` (`shards/`), the generated SUMO splits among them
+    (nothing else is cached; `XDG_CACHE_HOME` is not read)."""
     return Path(os.environ.get("SDWRAP_CACHE", Path.home() / ".cache" / "sdwrap"))
 
 
@@ -282,16 +285,11 @@ def epoch_batches(
     Evaluation (`pad_remainder`): every record once, the last batch filled with copies whose
     `example.mask` is False.
     """
-    import grain
-
-    ds = shards.scene_dataset(reader, shuffle=shuffle, seed=epoch_seed(seed, epoch))
-    if pad_remainder:
-        ds = shards.pad_to_multiple(ds, batch_size)
-    ds = ds.batch(batch_size, drop_remainder=True, batch_fn=_BatchWithGraph(graph_fn))
-    if start_batch:
-        ds = ds[start_batch:]
-    options = grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=2)
-    return ds.to_iter_dataset(options)
+    return shards.batches(
+        reader, batch_size, shuffle=shuffle, seed=epoch_seed(seed, epoch),
+        pad_remainder=pad_remainder, num_threads=num_threads,
+        batch_fn=_BatchWithGraph(graph_fn), start_batch=start_batch,
+    )  # fmt: skip
 
 
 def batches_per_epoch(reader: ShardReader, batch_size: int) -> int:
