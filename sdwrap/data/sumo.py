@@ -42,7 +42,7 @@ What is generated, and how:
 As a source (`sdwrap.data.sources`, "sumo"): the options are `split` and any `SumoConfig`
 field; the units of a split are its networks, `<split>/<index>` (`network_units`), read by
 `load_network` in index order. A split has exactly `SumoConfig.size(split)` scenes
-(`split_size`): the shard pipeline (`sdwrap.data.shards.preprocess`, and so
+(`split_size`): the shard pipeline (`sdwrap.data.pipeline.preprocess`, and so
 `sdwrap.training.data.prepared_shards`, which caches them) writes the scenes of networks 0, 1,
 2, ... until it has that many. A network whose build or simulation fails is a counted skip
 with its reason (`network_failed_<stage>`) and its error, and the next networks fill in for it;
@@ -134,7 +134,7 @@ class SumoConfig:
       straight line is no straight one (the noiseless track);
     target_mix: (category, share) the selection aims at per network. The default follows the
       real Argoverse 2 sensor windows in ../shared/data (417 windows of two logs, Pittsburgh
-      and Miami, labelled by `sdwrap.data.shards.classify_tv_future`; its stationary 16% left
+      and Miami, labelled by `sdwrap.data.labels.classify_tv_future`; its stationary 16% left
       out, as SUMO TVs must move `min_tv_path_m`): 80% straight, 8% turns, 5% curves, 7% lane
       changes, the straight share split between open road and straight through a junction.
       Generator versions up to 3 drew 30% turns and 15% curves: 58% of their TV futures ended

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 CATEGORIES = ("turn", "curve", "lane_change", "junction_straight", "straight")
 """The selection's categories (`candidates`), from the noiseless future and SUMO's lane ids:
 what `SumoConfig.target_mix` draws towards. Not the scene-mix taxonomy of the records
-(`sdwrap.data.shards.CATEGORIES`), which every source shares."""
+(`sdwrap.data.labels.CATEGORIES`), which every source shares."""
 
 
 def _window_sum(flags: np.ndarray, start: np.ndarray, stop: np.ndarray) -> np.ndarray:
