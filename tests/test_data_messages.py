@@ -103,3 +103,19 @@ def test_the_data_flag_help_lists_every_source():
     help_of_data = text[start : text.index("(default:", start)]
     for source in sources.SOURCES.values():
         assert "".join(f"{source.name} ({source.description})".split()) in help_of_data
+
+
+def test_a_reader_that_breaks_the_contract_is_a_skip_naming_it(monkeypatch):
+    """A reader returns one shape, a `ReadResult`; anything else (a bare list of scenarios, a
+    single Scenario) is a counted unexpected error that says so, for every unit."""
+
+    def load(path, unit, options):
+        return []
+
+    fake = sources.Source("shapeless", "returns a list", lambda path, options: ["u1"], load)
+    monkeypatch.setitem(sources.SOURCES, "shapeless", fake)
+    skips = sources.SkipCounter()
+    assert list(sources.load_unit("shapeless", "", "u1", skips)) == []
+    assert skips.counts == {sources.UNEXPECTED_ERROR: 1}
+    (example,) = skips.examples[sources.UNEXPECTED_ERROR]
+    assert "the shapeless reader returned a list, not a ReadResult" in example

@@ -427,6 +427,9 @@ def test_a_sample_is_drawn_across_units_and_only_it_is_built(tmp_path, monkeypat
 
     def load(path, unit, options):
         del path, options
+        return sources.ReadResult(windows(unit))
+
+    def windows(unit):
         for k in range(10):  # ten windows of one log
             sc = straight_road()
             sc.scenario_id = f"{unit}-{k}"
@@ -488,6 +491,9 @@ def _generated_source(monkeypatch, size: int, broken: str = "") -> list[str]:
         read.append(unit)
         if unit == broken:
             raise ValueError("network failed (injected)")
+        return sources.ReadResult(scenes(unit))
+
+    def scenes(unit):
         for name, make in HAND_BUILT.items():
             sc = make()
             sc.scenario_id, sc.labels = f"{unit}-{name}", {"unit": unit, "k": len(read)}

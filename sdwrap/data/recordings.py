@@ -35,6 +35,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import shapely
 
+from sdwrap.data.sources import ReadResult  # the one shape of a reader's result
 from sdwrap.scene import Lane, Scenario
 
 DT_S = 0.1
@@ -44,23 +45,6 @@ SKIP_REASONS = (
     "tv_jump",
     "over_max_scenarios",
 )
-
-
-@dataclasses.dataclass
-class ReadResult:
-    """What a reader made of one recording.
-
-    scenarios: the usable windows, in order of window start, then TV.
-    skipped: count per reason of candidate windows that were not used (see the module docstring);
-      every reason of the reader is present, with 0 where nothing was skipped.
-    """
-
-    scenarios: list[Scenario]
-    skipped: dict[str, int]
-
-    @property
-    def num_skipped(self) -> int:
-        return sum(self.skipped.values())
 
 
 @dataclasses.dataclass

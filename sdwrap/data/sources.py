@@ -51,7 +51,7 @@ import functools
 import importlib
 import json
 import traceback
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -124,13 +124,22 @@ class SourceNotAvailable(RuntimeError):
 
 @dataclasses.dataclass
 class ReadResult:
-    """What a reader returns for one work unit: the scenarios read and the ones it skipped.
+    """What a reader makes of one work unit, the one shape every reader returns.
 
-    skipped: (where, reason) pairs, `where` naming the scenario or file, `reason` a short text.
+    scenarios: the scenarios read, in order: a list, or an iterator that streams them (those
+      yielded before an error of the unit are kept).
+    skipped: how many candidates (windows, TVs) of the unit the reader could not use, by
+      reason; a reader may list every reason it has, with 0 where none was skipped.
+    A unit that cannot be read at all raises `ValueError` instead, its `reason` attribute (if
+    any) the skip reason.
     """
 
-    scenarios: Sequence[Scenario]
-    skipped: Sequence[tuple[str, str]] = ()
+    scenarios: Iterable[Scenario]
+    skipped: Mapping[str, int] = dataclasses.field(default_factory=dict)
+
+    @property
+    def num_skipped(self) -> int:
+        return sum(self.skipped.values())
 
 
 class SkipCounter:
@@ -200,7 +209,7 @@ class Source:
     """A registered dataset.
 
     units: (path, options) -> the work units (paths as str), in a fixed order.
-    load: (path, unit, options) -> `ReadResult`, or an iterable of `Scenario`s (streamed).
+    load: (path, unit, options) -> `ReadResult`.
     plausible_only: skip the scenarios that fail `implausible` (the readers of recorded data
       files; not the simulated sumo data, nor scenarios built in code).
     unit_hint: what one unit looks like on disk, for the error when a path holds none.
@@ -347,7 +356,7 @@ def _av1_load(path: str, unit: str, options: Mapping[str, Any]):
     load_sequence = _entry_point("av1")
     city_map = _av1_city_map(str(_av1_map_dir(path, options)), _csv_city(unit))
     kwargs = {k: v for k, v in options.items() if k != "map_dir"}
-    return load_sequence(unit, city_map, **kwargs)
+    return ReadResult([load_sequence(unit, city_map, **kwargs)])  # one window per CSV
 
 
 def _av2_sensor_units(path: str, options: Mapping[str, Any]) -> list[str]:
@@ -470,27 +479,6 @@ def list_units(source: str, path: str, **options) -> list[str]:
     return units
 
 
-def _skipped_entries(skipped) -> Iterator[tuple[str, str, str, int]]:
-    """(reason, where, message, count) from a reader's `skipped`, whatever its shape: a
-    reason -> count mapping, (where, reason[, message]) pairs, reason strings, or objects with
-    `reason` (and `scenario_id` / `where`, `message`) attributes."""
-    if not skipped:
-        return
-    if isinstance(skipped, Mapping):
-        for reason, count in skipped.items():
-            yield str(reason), "", "", int(count)
-        return
-    for entry in skipped:
-        if isinstance(entry, str):
-            yield entry, "", "", 1
-        elif isinstance(entry, tuple | list) and len(entry) >= 2:
-            yield str(entry[1]), str(entry[0]), " ".join(str(e) for e in entry[2:]), 1
-        else:
-            reason = getattr(entry, "reason", None) or type(entry).__name__
-            where = getattr(entry, "scenario_id", None) or getattr(entry, "where", "") or ""
-            yield str(reason), str(where), str(getattr(entry, "message", "") or ""), 1
-
-
 def load_unit(
     source: str, path: str, unit: str, skips: SkipCounter, **options
 ) -> Iterator[Scenario]:
@@ -500,21 +488,21 @@ def load_unit(
     `reason` attribute if it has one (e.g. av1's `SequenceSkipped`), else `READ_ERROR`
     (scenarios it yielded before stay); any other exception ends the unit the same way, counted
     as `UNEXPECTED_ERROR` with its type, message and line (`SourceNotAvailable` propagates).
-    Skips the reader reports itself are counted under its reasons; for a `plausible_only`
-    source, a scenario `implausible` rejects is counted as `IMPLAUSIBLE` and not yielded.
+    The reader returns a `ReadResult` (anything else is such an error, naming the contract); the
+    skips it reports (`ReadResult.skipped`, counts by reason) are counted under its reasons;
+    for a `plausible_only` source, a scenario `implausible` rejects is counted as `IMPLAUSIBLE`
+    and not yielded.
     """
     src = _get(source)
     try:
         result = src.load(path, unit, options)
-        if isinstance(result, ReadResult) or hasattr(result, "scenarios"):
-            for reason, where, message, count in _skipped_entries(getattr(result, "skipped", ())):
-                skips.add(reason, where or unit, message, count=count)
-            scenarios = result.scenarios
-        elif isinstance(result, Scenario):
-            scenarios = [result]
-        else:
-            scenarios = result
-        for scenario in scenarios:
+        if not isinstance(result, ReadResult):
+            raise TypeError(
+                f"the {source} reader returned a {type(result).__name__}, not a ReadResult"
+            )
+        for reason, count in result.skipped.items():
+            skips.add(str(reason), unit, count=int(count))
+        for scenario in result.scenarios:
             problem = implausible(scenario) if src.plausible_only else ""
             if problem:
                 skips.add(IMPLAUSIBLE, f"{unit} (scenario {scenario.scenario_id})", problem)
