@@ -35,7 +35,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import shapely
 
-from sdwrap.data.sources import ReadResult  # the one shape of a reader's result
+from sdwrap.data.reading import ReadResult  # the one shape of a reader's result
 from sdwrap.scene import Lane, Scenario
 
 DT_S = 0.1

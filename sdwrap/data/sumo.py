@@ -76,7 +76,7 @@ import numpy as np
 import shapely
 
 from sdwrap.data import sumo_networks
-from sdwrap.data.sources import ReadResult
+from sdwrap.data.reading import ReadResult
 from sdwrap.data.sumo_networks import read_network_map, sumo_binary
 from sdwrap.data.sumo_selection import (
     CATEGORIES,
