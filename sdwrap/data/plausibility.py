@@ -1,11 +1,12 @@
 """Plausibility (`implausible`, applied by `sdwrap.data.sources.load_unit` to every scenario the
 reader of a recorded dataset yields: av2, commonroad, av1, av2_sensor, the sources with
 `plausible_only`): a scenario with a non-finite valid position, an agent faster than
-`MAX_SPEED_MPS` between consecutive valid steps, no drivable area within `MAX_TV_DRIVABLE_DISTANCE_M` of the TV's current position, or a
-lane that reaches farther than `MAX_MAP_EXTENT_M` from the TV or is longer than
-`MAX_LANE_LENGTH_M` is skipped as `IMPLAUSIBLE`, with the reason. The readers also cap the sizes
-they derive from data (`MAX_LANE_LENGTH_M` for resampled boundaries, `MAX_TIME_STEPS` for time
-grids), raising `ValueError` naming the file and field. All the limits are here, in one place.
+`MAX_SPEED_MPS` between consecutive valid steps, no drivable area within
+`MAX_TV_DRIVABLE_DISTANCE_M` of the TV's current position, or a lane that reaches farther than
+`MAX_MAP_EXTENT_M` from the TV or is longer than `MAX_LANE_LENGTH_M` is skipped as
+`IMPLAUSIBLE`, with the reason. The readers also cap the sizes they derive from data
+(`MAX_LANE_LENGTH_M` for resampled boundaries, `MAX_TIME_STEPS` for time grids), raising
+`ValueError` naming the file and field. All the limits are here, in one place.
 """
 
 from __future__ import annotations
