@@ -54,8 +54,9 @@ class ReadResult:
 class SkipCounter:
     """Counts skipped scenarios by reason and keeps the first few messages of each reason.
 
-    `add` logs every skip (absl logging, warning level). Counters from worker processes are
-    combined with `merge`; `to_json` / `from_json` carry them through JSON manifests.
+    `add` logs every skip with a message (absl logging, warning level). Counters from worker
+    processes are combined with `merge`; `to_json` / `from_json` carry them through JSON
+    manifests.
     """
 
     def __init__(self) -> None:
@@ -68,6 +69,9 @@ class SkipCounter:
         """Count `count` skips of one reason.
 
         reason: short key (e.g. 'read error'); where: scenario id or path; message: the error.
+        A skip with a message (an error) is logged; one without (a reader's count of candidates
+        it could not use: windows too short, SUMO TVs that do not move) is only counted, so a
+        source of many units (every SUMO network) does not fill the console.
         """
         if count <= 0:
             return
@@ -78,7 +82,7 @@ class SkipCounter:
         examples = self.examples.setdefault(reason, [])
         if len(examples) < _EXAMPLES_PER_REASON:
             examples.append(text)
-        if log:
+        if log and message:
             logging.warning("skipped (%s) %s", reason, text)
 
     def merge(self, other: SkipCounter) -> None:
