@@ -6,10 +6,11 @@ steps, Tf future steps, N centrelines, M points per centreline.
 What a shard holds. One record per usable scenario: the padded TV-frame `Scene` of
 `build_scene(scenario, scene_config)`, the `Centrelines` of `find_centrelines(scene,
 centreline_config)`, the scene-mix category of the TV's ground-truth future
-(`classify_tv_future`),
-per future step whether that TV waypoint lies on the scenario's drivable area (exactly, with
-shapely: `sdwrap.metrics.on_drivable_area_exact` on the world-frame polygon), the scenario id and
-the source. Training and the benchmarks therefore never redo the host-side work.
+(`classify_tv_future`), per future step whether that TV waypoint lies on the scenario's
+drivable area (exactly, with shapely: `sdwrap.metrics.on_drivable_area_exact` on the
+world-frame polygon), the scenario id, the source and the labels its reader gave it
+(`Scenario.labels`, e.g. the SUMO generator's selection labels). Training and the benchmarks
+therefore never redo the host-side work.
 
 Format. A shard directory holds `scenes-00000.array_record`, `scenes-00001.array_record`, ...
 (ArrayRecord files, Google's random-access record format that Grain reads; written with
@@ -17,13 +18,14 @@ Format. A shard directory holds `scenes-00000.array_record`, `scenes-00001.array
 compressed) and `manifest.json`. A record is `b"SDS1"`, the CRC-32 of the payload (4 bytes,
 little endian) and the payload: a msgpack map (`flax.serialization.msgpack_serialize`, numpy
 arrays as typed binary, no pickle) with scenario_id, source and example (the `Example` fields,
-scene and centrelines as maps of their fields). The manifest records the format version, the
-configs (`SceneConfig`, `CentrelineConfig`, `MixConfig`) and their hash (`config_hash`), the
-shape and dtype of every array (`spec`), the source, path and options, every shard's record
-count, byte size and SHA-256, the preprocessing summary (counts, skips by reason, scene mix,
-on-road waypoints) and its own `checksum` (the SHA-256 of the canonical JSON of all the rest;
-format version 2, so version-1 manifests, which have none, are refused and rebuilt). One dataset
-has one config: every record has the `spec` shapes.
+scene and centrelines as maps of their fields), and labels only where the reader gave any (so
+the records of the other sources are byte for byte what they were). The manifest records the
+format version, the configs (`SceneConfig`, `CentrelineConfig`, `MixConfig`) and their hash
+(`config_hash`), the shape and dtype of every array (`spec`), the source, path and options,
+every shard's record count, byte size and SHA-256, the preprocessing summary (counts, skips by
+reason, scene mix, on-road waypoints) and its own `checksum` (the SHA-256 of the canonical JSON
+of all the rest; format version 2, so version-1 manifests, which have none, are refused and
+rebuilt). One dataset has one config: every record has the `spec` shapes.
 
 Why ArrayRecord + Grain: random access per record lets `grain.MapDataset.shuffle` give a global,
 seeded, per-epoch permutation without holding the dataset in memory (records are read on
