@@ -1,6 +1,6 @@
 """Where the drivable area ends: ground truth, CA / CA-SD predictions and the road's shoulder, on
 the SUMO dataset (the lanes-only area of GENERATOR_VERSION 2 and the road surface with a
-shoulder, `sumo_networks.SHOULDER_M`) and on the real samples in ../shared/data.
+shoulder, `sumo_map.SHOULDER_M`) and on the real samples in ../shared/data.
 
 Signed distance of a waypoint to the drivable-area boundary: > 0 inside, < 0 outside, measured
 in the world frame on the whole area (not the scene's 150 m crop). Rows per source and area:
@@ -41,7 +41,7 @@ from absl import app, flags
 from sdwrap import console, metrics
 from sdwrap.baselines import constant_acceleration_sd
 from sdwrap.centrelines import find_centrelines
-from sdwrap.data import shards, sources, sumo, sumo_networks
+from sdwrap.data import shards, sources, sumo, sumo_map, sumo_network_spec, sumo_networks
 from sdwrap.data.recordings import lane_polygon
 from sdwrap.models.constant_acceleration import constant_acceleration
 from sdwrap.scene import build_scene, scene_to_world, stack_scenes
@@ -74,14 +74,14 @@ def sumo_net(config: sumo.SumoConfig, index: int, folder: Path) -> Path:
     rng = sumo.network_rng(config, "val", index)
     weights = np.array(config.network_weights, np.float64)
     kind = config.network_kinds[int(rng.choice(len(weights), p=weights / weights.sum()))]
-    return sumo_networks.build_net(sumo_networks.make_network(kind, rng), folder)
+    return sumo_network_spec.build_net(sumo_networks.make_network(kind, rng), folder)
 
 
 def area_names() -> dict[str, float]:
     """{area name: shoulder width}: the v2 lanes-only area, the fix, and the sensitivity widths."""
     names = {
         "lanes (v2)": 0.0,
-        f"road surface {sumo_networks.SHOULDER_M} m": sumo_networks.SHOULDER_M,
+        f"road surface {sumo_map.SHOULDER_M} m": sumo_map.SHOULDER_M,
     }
     names.update({f"shoulder {w} m": float(w) for w in FLAGS.extra_shoulders})
     return names
@@ -100,7 +100,7 @@ def sumo_maps(config, scenarios):
         with tempfile.TemporaryDirectory() as folder:
             net = sumo_net(config, int(index), Path(folder))
             for name, width in area_names().items():
-                net_map = sumo_networks.read_network_map(net, shoulder_m=width)
+                net_map = sumo_map.read_network_map(net, shoulder_m=width)
                 areas[name][index] = net_map.drivable_area
         cached = next(s for s in scenarios if network_of(s) == index)
         assert set(net_map.lanes) == set(cached.lanes), f"network {index} was not rebuilt as cached"

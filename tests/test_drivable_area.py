@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 import shapely
 
-from sdwrap.data import sumo_networks
-from sdwrap.data.sumo_networks import SHOULDER_M, NetworkSpec
+from sdwrap.data import sumo_map, sumo_network_spec
+from sdwrap.data.sumo_map import SHOULDER_M
+from sdwrap.data.sumo_network_spec import NetworkSpec
 
 WIDTH_M, SIDE_M = 3.2, 100.0
 STRIP_M = 2 * SHOULDER_M + 1.0  # wider than two shoulders: must stay a gap
@@ -43,8 +44,8 @@ def maps(tmp_path_factory):
             a, b, [[x0, y], [x1, y]], num_lanes=1, speed_mps=25.0, width_m=WIDTH_M,
             spread_type="center",
         )  # fmt: skip
-    path = sumo_networks.build_net(net, tmp_path_factory.mktemp("net"))
-    return sumo_networks.read_network_map(path), sumo_networks.read_network_map(path, shoulder_m=0)
+    path = sumo_network_spec.build_net(net, tmp_path_factory.mktemp("net"))
+    return sumo_map.read_network_map(path), sumo_map.read_network_map(path, shoulder_m=0)
 
 
 def _right_of_middle(lane, offsets_m):

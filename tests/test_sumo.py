@@ -27,7 +27,15 @@ import shapely
 from roads import TINY_SUMO
 
 from sdwrap.centrelines import find_centrelines
-from sdwrap.data import shards, sources, sumo, sumo_networks, sumo_selection
+from sdwrap.data import (
+    shards,
+    sources,
+    sumo,
+    sumo_map,
+    sumo_network_spec,
+    sumo_networks,
+    sumo_selection,
+)
 from sdwrap.scene import AgentType, build_scene
 
 TINY = TINY_SUMO
@@ -245,7 +253,7 @@ def test_a_split_its_networks_cannot_fill_is_an_error_and_leaves_nothing(tmp_pat
 def test_every_network_kind_builds_a_map_that_covers_its_lanes(kind, tmp_path):
     spec = sumo_networks.make_network(kind, np.random.default_rng([11, 0]))
     assert spec.trip_pairs(), "traffic needs a way in and out"
-    net_map = sumo_networks.read_network_map(sumo_networks.build_net(spec, tmp_path))
+    net_map = sumo_map.read_network_map(sumo_network_spec.build_net(spec, tmp_path))
     assert any(k.startswith(":") for k in net_map.lanes)
     points = np.concatenate([lane.centreline_xy for lane in net_map.lanes.values()])
     assert shapely.intersects_xy(net_map.drivable_area, points[:, 0], points[:, 1]).all()

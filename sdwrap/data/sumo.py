@@ -6,8 +6,9 @@ current step, Tf = 30 future) at 10 Hz, V vehicles of a simulation, St its steps
 
 What is generated, and how:
 1. Networks. For every network of a split a kind ("grid", "intersection", "curves", "ramp") is
-   drawn and `sdwrap.data.sumo_networks` writes its plain XML; `netconvert` builds the lanes,
-   the junction shapes and the internal lanes (turning paths).
+   drawn, `sdwrap.data.sumo_networks` draws the network, `sumo_network_spec` writes its plain
+   XML, and `netconvert` builds the lanes, the junction shapes and the internal lanes (turning
+   paths).
 2. Traffic (`sdwrap.data.sumo_simulation`). Random trips from the fringe edges to the fringe
    edges (Poisson departures, a rate per entry lane drawn per network), a mix of car, SUV, van
    and truck types; SUMO routes them and simulates at 0.1 s with its car-following model
@@ -36,7 +37,7 @@ What is generated, and how:
    `min_window_gap_steps` apart). The agents of a scenario are the TV (index 0) and every
    vehicle that comes within `agent_radius_m` of the TV's current position during the window.
 5. Map. Lanes from the `.net.xml` including the internal lanes, links through the connections'
-   `via` lanes, neighbours, widths, and the drivable area (see `sumo_networks.read_network_map`);
+   `via` lanes, neighbours, widths, and the drivable area (see `sumo_map.read_network_map`);
    every scenario of a network shares that network's (whole) map.
 
 As a source (`sdwrap.data.sources`, "sumo"): the options are `split` and any `SumoConfig`
@@ -77,7 +78,8 @@ import shapely
 
 from sdwrap.data import sumo_networks
 from sdwrap.data.reading import ReadResult
-from sdwrap.data.sumo_networks import read_network_map, sumo_binary
+from sdwrap.data.sumo_map import read_network_map
+from sdwrap.data.sumo_network_spec import build_net, sumo_binary
 from sdwrap.data.sumo_selection import (
     CATEGORIES,
     candidates,
@@ -263,7 +265,7 @@ def simulate_network(config: SumoConfig, split: str, index: int) -> ReadResult:
         with tempfile.TemporaryDirectory(prefix="sdwrap_sumo_") as folder:
             folder = Path(folder)
             spec = sumo_networks.make_network(kind, rng)
-            net = sumo_networks.build_net(spec, folder)
+            net = build_net(spec, folder)
             stage = "map"
             net_map = read_network_map(net)
             stage = "routes"

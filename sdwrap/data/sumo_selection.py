@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import shapely
 
-from sdwrap.data.sumo_networks import NetworkMap, junction_of
+from sdwrap.data.sumo_map import NetworkMap, junction_of
 from sdwrap.data.sumo_simulation import DT_S, Tracks
 from sdwrap.scene import AgentType, Lane, Scenario
 

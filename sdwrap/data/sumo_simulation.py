@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from sdwrap.data.sumo_networks import run_sumo_tool, sumo_binary
+from sdwrap.data.sumo_network_spec import run_sumo_tool, sumo_binary
 
 if TYPE_CHECKING:
     from sdwrap.data.sumo import SumoConfig
