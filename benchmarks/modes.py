@@ -181,6 +181,7 @@ def main(argv):
                 f"{100 * np.min(s['win_share']):.1f}",
                 _fmt(100 * s["top1_share"], 1) if ranked else "-",
                 f"{s['top1_rank']:.2f}" if ranked else "-",
+                f"{s['cv_rank']:.2f}",
                 f"{s['prob_travel_corr']:.2f}" if ranked else "-",
                 _fmt(s["sorted_probability"][:3]) if ranked else "-",
             ])  # fmt: skip
@@ -207,7 +208,9 @@ def main(argv):
         f"# Modes on {scenes} scenes of {where}",
         "win share: % of scenes in which each mode (0..K-1) is the min-FDE mode; most probable: "
         "% in which it has the highest probability; top-1 rank: "
-        "the most probable mode's endpoint-error rank (0 = best; random 2.5); corr: mean "
+        "the most probable mode's endpoint-error rank (0 = best; random 2.5); CV-nearest "
+        "rank: that of the mode ending nearest the TV's constant-velocity endpoint (a ranking "
+        "by the TV's own kinematics, no probabilities); corr: mean "
         "per-scene correlation of probability and path length; '-': no ranking probabilities.",
         benchmark.markdown(
             [
@@ -218,6 +221,7 @@ def main(argv):
                 "least [%]",
                 "most probable per mode [%]",
                 "top-1 rank",
+                "CV-nearest rank",
                 "corr(p, length)",
                 "top-3 mean sorted p",
             ],  # fmt: skip

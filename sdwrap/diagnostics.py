@@ -19,8 +19,11 @@ from sdwrap import metrics
 from sdwrap.scene import Prediction, Scene
 
 
-def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Array]:
-    """Per-scene mode facts of the TV (agent 0).
+def mode_diagnostics(
+    prediction: Prediction, scene: Scene, dt_s: float = 0.1
+) -> dict[str, jax.Array]:
+    """Per-scene mode facts of the TV (agent 0); `dt_s` is the step of the scenes (10 Hz for
+    every source).
 
     Returns:
       'winner' () int32: the valid mode of least FDE (-1 without ground truth or valid mode);
@@ -30,7 +33,10 @@ def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Arra
       'fde' (K,): each mode's FDE at the last valid ground-truth step (inf for masked modes);
       'endpoint' (K, 2): each mode's last waypoint; 'travel' (K,): its path length [m];
       'probability' (K,): renormalised over the valid modes; 'mode_mask' (K,);
-      'tv_speed' (): the TV's speed at the last history step [m/s].
+      'tv_speed' (): the TV's speed at the last history step [m/s];
+      'cv_rank' () float: the FDE rank (as 'top1_rank') of the mode whose endpoint is nearest
+        the TV's constant-velocity endpoint: a ranking by the TV's own kinematics, against
+        which the model's probabilities are measured.
     """
     traj = jnp.asarray(prediction.trajectories, jnp.float32)
     mask = jnp.asarray(prediction.mode_mask).astype(bool)
@@ -42,6 +48,10 @@ def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Arra
     rank = jnp.sum(mask & (fde < top_fde)).astype(jnp.float32)
     steps = jnp.linalg.norm(jnp.diff(traj, axis=-2), axis=-1)
     start = jnp.linalg.norm(traj[:, 0], axis=-1)  # from the TV's current position (origin)
+    velocity = scene.agent_velocity[0, -1]
+    cv_end = scene.agent_xy[0, -1] + velocity * dt_s * traj.shape[-2]
+    cv_gap = jnp.where(mask, jnp.linalg.norm(traj[:, -1] - cv_end, axis=-1), jnp.inf)
+    cv_fde = fde[jnp.argmin(cv_gap)]
     return {
         "winner": jnp.where(defined, jnp.argmin(fde), -1).astype(jnp.int32),
         "top1": jnp.argmax(one_hot).astype(jnp.int32),
@@ -51,7 +61,8 @@ def mode_diagnostics(prediction: Prediction, scene: Scene) -> dict[str, jax.Arra
         "travel": start + jnp.sum(steps, axis=-1),
         "probability": metrics.renormalise_probabilities(prediction.probabilities, mask),
         "mode_mask": mask,
-        "tv_speed": jnp.linalg.norm(scene.agent_velocity[0, -1]),
+        "tv_speed": jnp.linalg.norm(velocity),
+        "cv_rank": jnp.where(defined, jnp.sum(mask & (fde < cv_fde)).astype(jnp.float32), jnp.nan),
     }
 
 
@@ -65,7 +76,9 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
     'mean_probability' (K,); 'sorted_probability' (K,) the mean of each scene's probabilities
     sorted high to low (near-equal rows: the weights hardly depend on the scene);
     'top1_rank' its mean (random ranking: (K - 1) / 2); 'prob_travel_corr' the mean over scenes
-    of the Pearson correlation between the modes' probabilities and their path lengths.
+    of the Pearson correlation between the modes' probabilities and their path lengths;
+    'cv_rank' the mean rank of the mode nearest the constant-velocity endpoint (NaN if not
+    computed).
     """
     winner = np.asarray(values["winner"])
     mask = np.asarray(values["mode_mask"])
@@ -88,6 +101,9 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
         "sorted_probability": np.nanmean(-np.sort(-np.nan_to_num(p[have], nan=-1.0)), axis=0),
         "top1_rank": float(np.nanmean(np.asarray(values["top1_rank"])[have])),
         "prob_travel_corr": _mean_row_correlation(p[have], travel[have]),
+        "cv_rank": float(np.nanmean(np.asarray(values["cv_rank"])[have]))
+        if "cv_rank" in values
+        else float("nan"),
     }
 
 

@@ -25,7 +25,10 @@ def _scene(end_x: float, valid_steps: int = TF, speed: float = 10.0):
     valid[0, :valid_steps] = True
     velocity = np.zeros((2, 20, 2), np.float32)
     velocity[0, -1] = (0.6 * speed, 0.8 * speed)
-    return SimpleNamespace(future_xy=future, future_valid=valid, agent_velocity=velocity)
+    xy = np.zeros((2, 20, 2), np.float32)
+    return SimpleNamespace(
+        future_xy=future, future_valid=valid, agent_velocity=velocity, agent_xy=xy
+    )
 
 
 def _prediction(ends_x, probabilities, mask=None):
@@ -44,6 +47,21 @@ def test_winner_rank_and_travel():
     assert float(out["top1_rank"]) == 3.0
     np.testing.assert_allclose(out["travel"], [10, 20, 30, 40], rtol=1e-5)
     np.testing.assert_allclose(out["fde"], [21, 11, 1, 9], atol=1e-4)
+
+
+def test_the_constant_velocity_pick_is_ranked_by_its_own_error():
+    """Endpoints 10, 20, 30, 40 m ahead; the TV at 8 m/s straight ahead (CV endpoint 24 m over
+    3 s) picks mode 1 (20 m); the ground truth at 31 m ranks it behind modes 2 and 3: 2. A
+    masked mode on the CV endpoint is never the pick."""
+    scene = _scene(31.0)
+    scene.agent_velocity[0, -1] = (8.0, 0.0)
+    d = jax.tree.map(np.asarray, mode_diagnostics(_prediction([10, 20, 30, 40], [1] * 4), scene))
+    assert d["cv_rank"] == 2
+    masked = _prediction([10, 24, 30, 40], [1] * 4, mask=[True, False, True, True])
+    d = jax.tree.map(np.asarray, mode_diagnostics(masked, scene))
+    assert d["cv_rank"] == 0  # the nearest valid mode is the 30 m one, also the best
+    s = summarise_modes({k: v[None] for k, v in d.items()})
+    assert s["cv_rank"] == d["cv_rank"]
 
 
 def test_masked_modes_never_win_and_missing_ground_truth_is_undefined():
