@@ -83,14 +83,18 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
         assert minutes[name] > zoo.estimated_train_minutes(name), name
     with pytest.raises(ValueError, match="unknown config 'huge'; available: small, reproduce"):
         zoo.train_config("mpp", "huge")
-    # LaneGCN-SD's slower loop gets fewer epochs in the hour; its DO and NH twins are
-    # Cartesian and train like LaneGCN.
-    sd, cartesian = (
-        zoo.train_config("lanegcn_sd", "reproduce"),
-        zoo.train_config("lanegcn_do", "reproduce"),
-    )
-    assert sd.epochs < cartesian.epochs == zoo.train_config("lanegcn", "reproduce").epochs
-    assert zoo.train_config("lanegcn_sd") == zoo.train_config("lanegcn")
+    # Every row's reproduce budget is at most the hour the issue allows.
+    assert all(m <= 60 for m in minutes.values()), minutes
+    # The SD twins' slower loops get fewer epochs in the hour; the DO and NH twins are
+    # Cartesian and train like their family.
+    for family in zoo.FAMILIES:
+        sd, cartesian = (
+            zoo.train_config(f"{family}_sd", "reproduce"),
+            zoo.train_config(f"{family}_do", "reproduce"),
+        )
+        assert sd.epochs < cartesian.epochs == zoo.train_config(family, "reproduce").epochs
+        assert sd.lr_boundaries[0] < sd.epochs
+        assert zoo.train_config(f"{family}_sd") == zoo.train_config(family)
 
 
 def test_lanegcn_sd_trains_with_fewer_actors_supervised_and_the_same_parameters():
