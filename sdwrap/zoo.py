@@ -92,10 +92,14 @@ REPRODUCE_TRAIN_CONFIGS = {
 # with other jobs on the machine for its first three epochs; the seven alone took 5.8 min
 # each) and LaneGCN-SD (2026-12-22: its 8 epochs in 58.9 min, the first, which builds every
 # scene's graph, in 10.8, the others in about 7 each with their validation) and MultiPath++
-# (2026-12-22: its 24 epochs in 56.6 min, a niced test suite sharing the machine); the others
+# (2026-12-22: its 24 epochs in 56.6 min, a niced test suite sharing the machine) and
+# MultiPath++-SD (2026-12-22: its 20 epochs in 59.4 min, a test suite sharing the machine for
+# the last 23); the others
 # estimated from the small budget's minutes, in proportion to the epochs and scaled by the
 # 60 / 47 that LaneGCN's measurement came out above its own such estimate.
-MEASURED_REPRODUCE_MINUTES = {"lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 59, "mpp": 57}
+MEASURED_REPRODUCE_MINUTES = {
+    "lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 59, "mpp": 57, "mpp_sd": 59,
+}  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
         minutes
