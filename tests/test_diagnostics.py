@@ -57,11 +57,10 @@ def test_the_constant_velocity_pick_is_ranked_by_its_own_error():
     scene.agent_velocity[0, -1] = (8.0, 0.0)
     d = jax.tree.map(np.asarray, mode_diagnostics(_prediction([10, 20, 30, 40], [1] * 4), scene))
     assert d["cv_rank"] == 2
+    assert summarise_modes({k: v[None] for k, v in d.items()})["cv_rank"] == 2
     masked = _prediction([10, 24, 30, 40], [1] * 4, mask=[True, False, True, True])
     d = jax.tree.map(np.asarray, mode_diagnostics(masked, scene))
     assert d["cv_rank"] == 0  # the nearest valid mode is the 30 m one, also the best
-    s = summarise_modes({k: v[None] for k, v in d.items()})
-    assert s["cv_rank"] == d["cv_rank"]
 
 
 def test_masked_modes_never_win_and_missing_ground_truth_is_undefined():
