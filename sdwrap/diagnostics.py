@@ -77,8 +77,7 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
     sorted high to low (near-equal rows: the weights hardly depend on the scene);
     'top1_rank' its mean (random ranking: (K - 1) / 2); 'prob_travel_corr' the mean over scenes
     of the Pearson correlation between the modes' probabilities and their path lengths;
-    'cv_rank' the mean rank of the mode nearest the constant-velocity endpoint (NaN if not
-    computed).
+    'cv_rank' the mean rank of the mode nearest the constant-velocity endpoint.
     """
     winner = np.asarray(values["winner"])
     mask = np.asarray(values["mode_mask"])
@@ -101,9 +100,7 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
         "sorted_probability": np.nanmean(-np.sort(-np.nan_to_num(p[have], nan=-1.0)), axis=0),
         "top1_rank": float(np.nanmean(np.asarray(values["top1_rank"])[have])),
         "prob_travel_corr": _mean_row_correlation(p[have], travel[have]),
-        "cv_rank": float(np.nanmean(np.asarray(values["cv_rank"])[have]))
-        if "cv_rank" in values
-        else float("nan"),
+        "cv_rank": float(np.nanmean(np.asarray(values["cv_rank"])[have])),
     }
 
 
