@@ -14,7 +14,7 @@ import pytest
 import shapely
 
 from sdwrap.centrelines import find_centrelines
-from sdwrap.data import av1
+from sdwrap.data import av1, av1_map
 from sdwrap.scene import AgentType, SceneConfig, build_scene
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "av1"
@@ -70,7 +70,7 @@ def test_city_map(city_map, scenario):
     assert scenario.lanes["9601004"].right_neighbour == "9601001"
     assert scenario.lanes["9601003"].predecessors == ("9601001",)
     assert scenario.lanes["9601003"].is_intersection and not fork.is_intersection
-    assert all(lane.width_m == av1.LANE_WIDTH_M for lane in scenario.lanes.values())
+    assert all(lane.width_m == av1_map.LANE_WIDTH_M for lane in scenario.lanes.values())
     np.testing.assert_array_equal(fork.centreline_xy[[0, -1]], [[2500, 1200], [2550, 1200]])
     turn = scenario.lanes["9601003"].centreline_xy
     np.testing.assert_allclose(turn[-1], [2565, 1215], atol=1e-9)
@@ -109,7 +109,7 @@ def api_lookup(raster, city_to_image, xy):
 
 def test_exact_polygons_match_the_api_lookup():
     raster, matrix = np.load(RASTER), np.load(SE2)
-    exact = av1.raster_to_polygons(raster, matrix, exact=True)
+    exact = av1_map.raster_to_polygons(raster, matrix, exact=True)
     xy = np.random.default_rng(0).uniform([2470, 1160], [2640, 1270], (20000, 2))
     np.testing.assert_array_equal(shapely.contains_xy(exact, *xy.T), api_lookup(raster, matrix, xy))
 
@@ -129,9 +129,9 @@ def test_simplified_polygons_stay_within_the_tolerance(seed, yaw):
     raster = random_raster(seed)
     c, s = math.cos(yaw), math.sin(yaw)
     matrix = np.array([[c, -s, 17.0], [s, c, -5.0], [0.0, 0.0, 1.0]])  # city -> image
-    exact = av1.raster_to_polygons(raster, matrix, exact=True)
-    simple = av1.raster_to_polygons(raster, matrix, tolerance_m=0.5)
-    contour = av1.raster_to_polygons(raster, matrix, tolerance_m=0.0)
+    exact = av1_map.raster_to_polygons(raster, matrix, exact=True)
+    simple = av1_map.raster_to_polygons(raster, matrix, tolerance_m=0.5)
+    contour = av1_map.raster_to_polygons(raster, matrix, tolerance_m=0.0)
     assert exact.is_valid and simple.is_valid and contour.is_valid
     assert abs(exact.area - raster.sum()) < 1e-6
 
@@ -154,12 +154,12 @@ def test_simplified_polygons_stay_within_the_tolerance(seed, yaw):
 def test_slanted_road_edges_lose_their_staircase():
     rows, cols = np.mgrid[0:300, 0:300]
     diagonal = np.abs(cols - rows) < 5  # 45 degrees: the contour is a straight line
-    assert shapely.get_num_coordinates(av1.raster_to_polygons(diagonal, np.eye(3))) <= 8
+    assert shapely.get_num_coordinates(av1_map.raster_to_polygons(diagonal, np.eye(3))) <= 8
     angle = math.radians(10.0)
     road = np.abs(-math.sin(angle) * cols + math.cos(angle) * rows - 100.0) < 5.0
     matrix = np.eye(3)
-    exact = av1.raster_to_polygons(road, matrix, exact=True)
-    simple = av1.raster_to_polygons(road, matrix)
+    exact = av1_map.raster_to_polygons(road, matrix, exact=True)
+    simple = av1_map.raster_to_polygons(road, matrix)
     # Measured: 235 -> 150 vertices at 10 degrees (a shallow staircase keeps some steps).
     assert shapely.get_num_coordinates(simple) < 0.7 * shapely.get_num_coordinates(exact)
     assert shapely.get_num_coordinates(simple) < SceneConfig().max_drivable_edges / 10

@@ -237,7 +237,7 @@ def _csv_city(path: str) -> str:
 
 @functools.lru_cache(maxsize=4)
 def _av1_city_map(map_dir: str, city: str):
-    from sdwrap.data.av1 import load_city_map
+    from sdwrap.data.av1_map import load_city_map
 
     return load_city_map(map_dir, city)
 
