@@ -35,7 +35,7 @@ from roads import (
     then_straight,
 )
 
-from sdwrap.data import pipeline, shards, sources
+from sdwrap.data import pipeline, shards, source_registry, sources
 from sdwrap.data.av2 import load_scenario
 from sdwrap.scene import Lane, SceneConfig
 
@@ -370,9 +370,9 @@ def test_sources_that_are_not_there_say_so(tmp_path):
     with pytest.raises(FileNotFoundError):
         sources.iter_scenarios("av2", str(tmp_path / "missing"))
     with pytest.raises(sources.SourceNotAvailable, match="'x' is not available yet.*not_here"):
-        sources._reader("x", "not_here", "load")
+        source_registry._reader("x", "not_here", "load")
     with pytest.raises(sources.SourceNotAvailable, match="av2 has no function load_log"):
-        sources._reader("x", "av2", "load_log")
+        source_registry._reader("x", "av2", "load_log")
     with pytest.raises(FileNotFoundError, match="map_dir"):
         sources.iter_scenarios("av1", str(tmp_path))
     assert sources.parse_option("num_history=20") == ("num_history", 20)

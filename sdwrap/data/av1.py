@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from sdwrap.data.av1_map import CityMap, load_city_map
+from sdwrap.data.plausibility import MAX_MAP_EXTENT_M
 from sdwrap.data.recordings import ReadResult
-from sdwrap.data.sources import MAX_MAP_EXTENT_M
 from sdwrap.scene import AgentType, Scenario
 
 DT_S = 0.1
