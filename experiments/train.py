@@ -5,19 +5,18 @@
     python experiments/train.py --model=ca_sd [--data=av2:DIR] [--max_scenarios=N]
 
 Baselines (ca, ca_sd: constant acceleration, Cartesian and along every centreline) are
-evaluated on --split. Learned models (lane_scorer; lanegcn and mpp with the _sd, _do and _nh
-variants) train on the train split of --data and validate on its val split (a source's train/
-and val/ folders, else a hash split of its logs by --val_fraction: `sdwrap.data.splits`;
-preprocessed into cached shards on first use) with their default budgets
-(`sdwrap.zoo.TRAIN_CONFIGS`; the hour-long budget with --config=reproduce, the paper's schedule
-with --config=paper), validate after every
-epoch, checkpoint to --workdir, continue an interrupted
-run with --resume, and end with a short report on original and perturbed val scenes.
+evaluated on --split of --data, from its cached shards as the learned rows are. Learned models
+(lane_scorer; lanegcn and mpp with the _sd, _do and _nh variants) train on the train split of
+--data and validate on its val split (a source's train/ and val/ folders, else a hash split of
+its logs by --val_fraction: `sdwrap.data.splits`; preprocessed into cached shards on first use)
+with their default budgets (`sdwrap.zoo.TRAIN_CONFIGS`; the hour-long budget with
+--config=reproduce, the paper's schedule with --config=paper), validate after every epoch,
+checkpoint to --workdir, continue an interrupted run with --resume, and end with a short report
+on original and perturbed val scenes.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 from pathlib import Path
 
@@ -28,7 +27,7 @@ from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
 from sdwrap.disk import NoSpaceError
-from sdwrap.evaluate import BASELINES, evaluate_baseline, evaluate_baseline_records
+from sdwrap.evaluate import BASELINES, evaluate_baseline_records
 from sdwrap.training import CheckpointError, distributed
 from sdwrap.training.data import prepared_shards
 from sdwrap.training.lock import WorkdirLocked
@@ -54,7 +53,11 @@ flags.DEFINE_string(
     f"first use; no PATH), av2:DIR (e.g. av2:{_SHARED_AV2}), commonroad:DIR, ...; the "
     "sources: " + sources.describe_sources(),
 )
-flags.DEFINE_string("split", "val", "split of the embedded SUMO dataset to evaluate on")
+flags.DEFINE_string(
+    "split", "val",
+    "the split a baseline is evaluated on: train, val, test (a source's folders, else the hash "
+    "split of --val_fraction) or all (the whole source, e.g. a small real sample)",
+)  # fmt: skip
 flags.DEFINE_integer(
     "max_scenarios", 0, "use at most this many scenarios (of each split, for training; 0: all)"
 )
@@ -92,17 +95,6 @@ flags.DEFINE_enum(
     "attack_convention", attack.DEFAULT_CONVENTION, list(attack.CONVENTIONS),
     "pseudo ground truth of the report's attacks (see benchmarks/scene_attack.py)",
 )  # fmt: skip
-
-
-def load(data: str):
-    """Scenarios of `SOURCE:PATH` (sources: sdwrap.data.sources.source_names())."""
-    source, _, path = data.partition(":")
-    if source not in sources.source_names():
-        raise app.UsageError(
-            f"--data: unknown source {source!r}; available: {', '.join(sources.source_names())}"
-        )
-    options = {"split": FLAGS.split} if sources.SOURCES[source].split_size else {}
-    return sources.iter_scenarios(source, path, **options)
 
 
 def train_learned(name: str) -> dict[str, float]:
@@ -150,16 +142,23 @@ def main(argv):
         except (WorkdirLocked, NoSpaceError, CheckpointError) as error:
             # Said in full by the message; a traceback would only bury it.
             raise SystemExit(f"error: {error}") from None
-    elif sources.SOURCES[FLAGS.data.partition(":")[0]].split_size is not None:
-        # A generated dataset (sumo): its cached shards, built on first use, hold the scenes.
-        reader = ShardReader(prepared_shards(FLAGS.data, FLAGS.split))
-        records = itertools.islice(reader, FLAGS.max_scenarios or None)
-        summary = evaluate_baseline_records(FLAGS.model, records, batch_size=FLAGS.batch_size or 32)
     else:
-        scenarios = load(FLAGS.data)
-        if FLAGS.max_scenarios:
-            scenarios = itertools.islice(scenarios, FLAGS.max_scenarios)
-        summary = evaluate_baseline(FLAGS.model, scenarios, batch_size=FLAGS.batch_size or 32)
+        # The split's cached shards, built on first use, hold the scenes: the same scenes,
+        # centrelines and split as the learned rows validate on.
+        try:
+            directory = prepared_shards(
+                FLAGS.data,
+                FLAGS.split,
+                max_scenarios=FLAGS.max_scenarios,
+                split_config=SplitConfig(val_fraction=FLAGS.val_fraction),
+                progress=FLAGS.progress,
+            )
+        except ValueError as error:  # an empty split, an unknown source: said in full
+            raise SystemExit(f"error: {error}") from None
+        summary = evaluate_baseline_records(
+            FLAGS.model, ShardReader(directory), batch_size=FLAGS.batch_size or 32,
+            progress=FLAGS.progress,
+        )  # fmt: skip
     print(f"\n| metric ({FLAGS.model}, val) | value |\n|---|---|")
     for key, value in summary.items():
         print(f"| {key} | {value:.3f} |")

@@ -1,8 +1,8 @@
 """Evaluation of predictors on a stream of scenarios: scenes, centrelines, predictions, metrics.
 
-The parameter-free constant-acceleration baselines are evaluated here directly; learned models
-plug in through the same `Prediction` type. Batches are padded to a fixed size so that every
-jitted call has one shape.
+The parameter-free constant-acceleration baselines are evaluated here, on records as the shard
+pipeline builds them; learned models plug in through the same `Prediction` type. Batches are
+padded to a fixed size so that every jitted call has one shape.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import numpy as np
 from tqdm import tqdm
 
 from sdwrap import baselines, metrics
-from sdwrap.centrelines import CentrelineConfig, find_centrelines
-from sdwrap.scene import Scenario, SceneConfig, build_scene, stack_scenes
+from sdwrap.centrelines import CentrelineConfig
+from sdwrap.data.labels import make_record
+from sdwrap.scene import Scenario, SceneConfig, stack_scenes
 
 BASELINES = baselines.NAMES
 
@@ -46,25 +47,24 @@ def evaluate_baseline(
     batch_size: int = 32,
     progress: bool = True,
 ) -> dict[str, float]:
-    """Mean metrics of CA ("ca") or CA-SD with all N * 6 modes ("ca_sd") over `scenarios`.
+    """Mean metrics of CA ("ca") or CA-SD with all N * 6 modes ("ca_sd") over `scenarios`,
+    each made into a record as the shard pipeline makes it (`labels.make_record`).
 
-    Scenarios that cannot be turned into a scene (validation errors) are skipped and counted in
-    the result's 'skipped' entry, never dropped silently.
+    Scenarios that cannot be turned into a scene or centrelines are skipped and counted in the
+    result's 'skipped' entry, never dropped silently.
     """
     skipped = 0
 
-    def scenes():
+    def records():
         nonlocal skipped
         for scenario in scenarios:
             try:
-                scene = build_scene(scenario, scene_config)
+                yield make_record(scenario, scene_config, centreline_config)
             except ValueError as error:
                 skipped += 1
                 tqdm.write(f"skipped {scenario.scenario_id}: {error}")
-                continue
-            yield scene, find_centrelines(scene, centreline_config)
 
-    summary = _evaluate(model, scenes(), batch_size, progress)
+    summary = evaluate_baseline_records(model, records(), batch_size=batch_size, progress=progress)
     summary["skipped"] = float(skipped)
     return summary
 
@@ -72,8 +72,8 @@ def evaluate_baseline(
 def evaluate_baseline_records(
     model: str, records: Iterable, *, batch_size: int = 32, progress: bool = True
 ) -> dict[str, float]:
-    """`evaluate_baseline` over shard records (`sdwrap.data.shards.Record`), whose scenes and
-    centrelines were built when the shards were: the cached SUMO splits, say."""
+    """`evaluate_baseline` over records (`sdwrap.data.shards.Record`) whose scenes and
+    centrelines are built: a split's cached shards, say (`experiments/train.py --model=ca`)."""
     pairs = ((r.example.scene, r.example.centrelines) for r in records)
     summary = _evaluate(model, pairs, batch_size, progress)
     summary["skipped"] = 0.0

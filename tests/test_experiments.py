@@ -1,6 +1,7 @@
 """The entry points run end to end on the real sample (tiny, CPU)."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,9 +11,9 @@ from roads import AV2_SAMPLE
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(*args):
+def run(*args, env=None):
     return subprocess.run(
-        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=300
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=300, env=env
     )
 
 
@@ -22,14 +23,25 @@ def test_train_entry_point_evaluates_ca_sd_and_writes_a_report(tmp_path):
         "experiments/train.py",
         "--model=ca_sd",
         f"--data=av2:{AV2_SAMPLE}",
+        "--split=all",  # one scenario: the whole source
         "--batch_size=2",
         f"--report={report}",
+        env={**os.environ, "SDWRAP_CACHE": str(tmp_path / "cache")},
     )
     assert done.returncode == 0, done.stderr[-2000:]
     values = json.loads(report.read_text())
     assert values["model"] == "ca_sd" and values["num_scenes"] == 1
     assert values["orp_pct"] == 0.0 and values["min_ade_m"] < 1.0
     assert "| orp_pct |" in done.stdout
+    # Its scenes are the split's cached shards, as a learned row's are; the default split of
+    # one scenario is empty, which the user is told in one line.
+    assert list((tmp_path / "cache" / "shards").glob("av2-all-*"))
+    done = run(
+        "experiments/train.py", "--model=ca", f"--data=av2:{AV2_SAMPLE}",
+        env={**os.environ, "SDWRAP_CACHE": str(tmp_path / "cache")},
+    )  # fmt: skip
+    assert done.returncode != 0 and "split 'val' is empty" in done.stderr
+    assert "Traceback" not in done.stderr
 
 
 def test_train_entry_point_offers_every_model_and_names_them_on_a_typo():
