@@ -127,6 +127,11 @@ PAPER_TRAIN_CONFIGS = {
 # --config: the model size and the training budget it names.
 CONFIGS = ("small", "reproduce", "paper")
 MODEL_SIZES = {"small": "small", "reproduce": "small", "paper": "paper"}
+# Training-only settings a budget changes on its model size (the parameters are the same, so
+# the model predicts alike). The reproduce budget's MultiPath++ rows train with the
+# winner-takes-all loss: measured against the mixture NLL (generator version 4, 24 epochs, the
+# first 500 val scenes, 2026-12-22) in the README's MultiPath++ section.
+MODEL_OVERRIDES = {"reproduce": {"mpp": {"loss": "winner_takes_all"}}}
 TRAIN_TABLES = {
     "small": TRAIN_CONFIGS, "reproduce": REPRODUCE_TRAIN_CONFIGS, "paper": PAPER_TRAIN_CONFIGS,
 }  # fmt: skip
@@ -161,18 +166,21 @@ def _check_config(config: str) -> None:
 
 
 def model(family: str, config: str = "small", frame: str = "cartesian") -> Model:
-    """The named family's model at the size of `config` (`MODEL_SIZES`), as trained in `frame`
+    """The named family's model at the size of `config` (`MODEL_SIZES`, with the budget's
+    training-only `MODEL_OVERRIDES`), as trained in `frame`
     (LaneGCN-SD supervises fewer actors, `lanegcn.sd_config`; its parameters are the same)."""
     _check_config(config)
-    config = MODEL_SIZES[config]
+    overrides = MODEL_OVERRIDES.get(config, {}).get(family, {})
+    size = MODEL_SIZES[config]
     if family == "lanegcn":
-        from sdwrap.models.lanegcn import lanegcn_model, sd_config
+        from sdwrap.models.lanegcn import CONFIGS, lanegcn_model, sd_config
 
-        return lanegcn_model(sd_config(config) if frame == "sd" else config)
+        built = dataclasses.replace(CONFIGS[size], **overrides)
+        return lanegcn_model(sd_config(built) if frame == "sd" else built)
     if family == "mpp":
-        from sdwrap.models.multipath import multipath_model
+        from sdwrap.models.multipath import CONFIGS, multipath_model
 
-        return multipath_model(config)
+        return multipath_model(dataclasses.replace(CONFIGS[size], **overrides))
     raise ValueError(f"unknown model family {family!r}")
 
 
