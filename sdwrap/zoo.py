@@ -83,7 +83,10 @@ REPRODUCE_TRAIN_CONFIGS = {
     # LaneGCN-SD's loop is slower than LaneGCN's (1.5 against 1.8-1.9 steps/s): 10 epochs took
     # 75.8 min (2026-12-22), so it gets the 8 that fit the hour.
     "lanegcn_sd": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=8, lr_boundaries=(6,)),
-    "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=24, lr_boundaries=(18,)),
+    # MultiPath++ (winner-takes-all, `MODEL_OVERRIDES`): 32 epochs against 24 (2026-12-22, 500
+    # val scenes): minADE 0.684 -> 0.691 m (within the epoch-to-epoch spread), MR1 60.0 ->
+    # 56.4%, top-1 rank 1.52 -> 1.44, in 49.5 min.
+    "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=32, lr_boundaries=(24,)),
     # MultiPath++-SD's loop is slower than MultiPath++'s (the small budget: 25 against 21 min
     # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
     "mpp_sd": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=20, lr_boundaries=(15,)),
@@ -92,13 +95,14 @@ REPRODUCE_TRAIN_CONFIGS = {
 # with other jobs on the machine for its first three epochs; the seven alone took 5.8 min
 # each) and LaneGCN-SD (2026-12-22: its 8 epochs in 58.9 min, the first, which builds every
 # scene's graph, in 10.8, the others in about 7 each with their validation) and MultiPath++
-# (2026-12-22: its 24 epochs in 56.6 min, a niced test suite sharing the machine) and
+# (2026-12-22: its 32 epochs in 49.5 min, with the winner-takes-all loss; 24 with the mixture
+# NLL took 56.6 with a niced test suite sharing the machine, 24 with winner-takes-all 36.6) and
 # MultiPath++-SD (2026-12-22: its 20 epochs in 59.4 min, a test suite sharing the machine for
 # the last 23); the others
 # estimated from the small budget's minutes, in proportion to the epochs and scaled by the
 # 60 / 47 that LaneGCN's measurement came out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
-    "lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 59, "mpp": 57, "mpp_sd": 59,
+    "lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 59, "mpp": 50, "mpp_sd": 59,
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
@@ -127,11 +131,12 @@ PAPER_TRAIN_CONFIGS = {
 # --config: the model size and the training budget it names.
 CONFIGS = ("small", "reproduce", "paper")
 MODEL_SIZES = {"small": "small", "reproduce": "small", "paper": "paper"}
-# Training-only settings a budget changes on its model size (the parameters are the same, so
-# the model predicts alike). The reproduce budget's MultiPath++ rows train with the
-# winner-takes-all loss: measured against the mixture NLL (generator version 4, 24 epochs, the
-# first 500 val scenes, 2026-12-22) in the README's MultiPath++ section.
-MODEL_OVERRIDES = {"reproduce": {"mpp": {"loss": "winner_takes_all"}}}
+# Training-only settings a budget changes on its model size, by (family, frame): the parameters
+# are the same, so the model predicts alike. At the reproduce budget the Cartesian MultiPath++
+# rows (mpp, mpp_do, mpp_nh) train with the winner-takes-all loss and MultiPath++-SD keeps the
+# mixture NLL, each the better of the two measured (generator version 4, the first 500 val
+# scenes, 2026-12-22; the README's MultiPath++ section).
+MODEL_OVERRIDES = {"reproduce": {("mpp", "cartesian"): {"loss": "winner_takes_all"}}}
 TRAIN_TABLES = {
     "small": TRAIN_CONFIGS, "reproduce": REPRODUCE_TRAIN_CONFIGS, "paper": PAPER_TRAIN_CONFIGS,
 }  # fmt: skip
@@ -170,7 +175,7 @@ def model(family: str, config: str = "small", frame: str = "cartesian") -> Model
     training-only `MODEL_OVERRIDES`), as trained in `frame`
     (LaneGCN-SD supervises fewer actors, `lanegcn.sd_config`; its parameters are the same)."""
     _check_config(config)
-    overrides = MODEL_OVERRIDES.get(config, {}).get(family, {})
+    overrides = MODEL_OVERRIDES.get(config, {}).get((family, frame), {})
     size = MODEL_SIZES[config]
     if family == "lanegcn":
         from sdwrap.models.lanegcn import CONFIGS, lanegcn_model, sd_config

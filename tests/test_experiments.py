@@ -85,10 +85,12 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
         assert longer.epochs > small.epochs and longer.batch_size == small.batch_size
         assert 0 < longer.lr_boundaries[0] < longer.epochs
         # The same model; the budget may change only how it trains (`zoo.MODEL_OVERRIDES`).
-        reproduce, small = zoo.model(family, "reproduce").config, zoo.model(family, "small").config
-        changed = {k for k, v in vars(reproduce).items() if vars(small)[k] != v}
-        assert changed == set(zoo.MODEL_OVERRIDES["reproduce"].get(family, {}))
-        assert changed <= {"loss"}
+        for frame in ("cartesian", "sd"):
+            reproduce = zoo.model(family, "reproduce", frame).config
+            small = zoo.model(family, "small", frame).config
+            changed = {k for k, v in vars(reproduce).items() if vars(small)[k] != v}
+            assert changed == set(zoo.MODEL_OVERRIDES["reproduce"].get((family, frame), {}))
+            assert changed <= {"loss"}
         assert zoo.run_dir(family, tmp_path, "reproduce") == tmp_path / "reproduce" / family
     assert zoo.run_dir("mpp", tmp_path) == tmp_path / "mpp"
     # The lane scorer's budget is the same in both, so they share its run.

@@ -159,6 +159,14 @@ class MultiPathConfig:
     # top-1 rank 2.15 -> 1.93, minADE 0.956 -> 0.954 m, ORP 4.0 -> 4.6%; but through the
     # wrapper MultiPath++-SD's minADE 0.697 -> 0.751 m and MR1 74.2 -> 75.0%, so it is an
     # option, not the default.
+    # "winner_takes_all" against "mixture" at the reproduce budget (24 epochs, generator version
+    # 4, 500 val scenes, 2026-12-22): minADE 0.790 -> 0.684 m, minFDE 1.666 -> 1.429 m, ORP 4.4
+    # -> 4.4%, MR1 60.8 -> 60.0%, top-1 rank 1.83 -> 1.52; on the turns (left 2.565 -> 1.609 m,
+    # right 2.141 -> 1.417 m) the modes no longer bend together. `sdwrap.zoo.MODEL_OVERRIDES`
+    # trains the Cartesian reproduce rows with it. In the frame of C* (MultiPath++-SD) it is
+    # worse: after 12-14 of 20 epochs minADE 0.804 against 0.771 m, minFDE 1.618 against 1.463,
+    # MR1 69.5 against 67.9% (mean of the three), so the SD twin and the small budget keep MPA's
+    # mixture NLL.
     loss: str = "mixture"
 
     @property
