@@ -353,7 +353,7 @@ def restored(
     """A learned predictor from the newest good checkpoint in `workdir` (default
     `<runs>/<name>`); FileNotFoundError without a checkpoint or its calibration."""
     family, frame, history = parse_model_name(name)
-    net = model(family, config)
+    net = model(family, config, frame)
     workdir = Path(workdir) if workdir else run_dir(name, runs, config)
     found = restore_run(task(name, config), reader, workdir, train_config(name, config))
     if found is None:
