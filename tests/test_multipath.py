@@ -14,6 +14,7 @@ from roads import NUM_FUTURE, NUM_HISTORY, SPEED_MPS, arc, graph, lane_area, lin
 
 from sdwrap.centrelines import find_centrelines
 from sdwrap.frenet import scene_to_frenet
+from sdwrap.metrics import mode_errors
 from sdwrap.models.multipath import (
     CONFIGS,
     InputWidths,
@@ -260,7 +261,8 @@ def _random_mixture(seed: int, k: int = 3, tf: int = 4):
     valid = rng.random(tf) < 0.7
     valid[0] = True
     params = (logits, mean, a, b, c)
-    return params, target, valid, Mixture(*(jnp.asarray(x, jnp.float32) for x in params))
+    arrays = [jnp.asarray(x, jnp.float32) for x in params]
+    return params, target, valid, Mixture(*arrays, scores=arrays[0])
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -276,7 +278,7 @@ def test_mixture_nll_matches_a_direct_float64_computation(seed):
 def test_mixture_nll_of_one_unit_gaussian_is_half_the_squared_error():
     d = np.array([[1.0, 2.0], [0.5, -1.0], [9.0, 9.0]], np.float32)
     zeros = jnp.zeros((1, 3))
-    mix = Mixture(jnp.zeros(1), jnp.zeros((1, 3, 2)), zeros, zeros, zeros)
+    mix = Mixture(jnp.zeros(1), jnp.zeros((1, 3, 2)), zeros, zeros, zeros, jnp.zeros(1))
     got = mixture_nll(mix, jnp.asarray(d), jnp.array([True, True, False]))
     assert float(got) == pytest.approx(0.5 * (5.0 + 1.25), rel=1e-6)
 
@@ -349,6 +351,44 @@ def test_the_alternative_losses_train(scenes, loss_name):
     assert np.mean(losses[-10:]) < losses[0] - 10.0, (losses[0], losses[-10:])
     with pytest.raises(ValueError, match="loss='hinge'"):
         multipath_model(dataclasses.replace(TINY, loss="hinge"), SCENE)
+
+
+def test_the_ranking_head_learns_the_closest_endpoint_without_touching_the_regression(scenes):
+    """Its cross-entropy has no gradient outside the head; the prediction's probabilities are
+    its softmax; and overfitting one scene makes the mode whose endpoint is closest the most
+    probable, apart from the mixture's own weights."""
+    model = multipath_model(dataclasses.replace(TINY, ranking_head=True), SCENE)
+    plain = multipath_model(TINY, SCENE)
+    scene = scenes[1]
+    params = model.init(jax.random.key(0), scene, None)
+    assert set(params) - set(plain.init(jax.random.key(0), scene, None)) == {"ranking_head"}
+
+    def ranking_ce(p):
+        return model.loss(p, scene, None, None)[1]["ranking_ce"]
+
+    grads = jax.grad(ranking_ce)(params)
+    for name, tree in grads.items():
+        norm = sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(tree))
+        assert (norm > 0) if name == "ranking_head" else (norm == 0), name
+
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+
+    @jax.jit
+    def step(p, o):
+        (loss, aux), g = jax.value_and_grad(model.loss, has_aux=True)(p, scene, None, None)
+        updates, o = tx.update(g, o, p)
+        return optax.apply_updates(p, updates), o, aux
+
+    for _ in range(200):
+        params, opt, aux = step(params, opt)
+    pred = model.apply(params, scene, None)
+    _, fde, _ = mode_errors(pred.trajectories, scene.future_xy[0], scene.future_valid[0])
+    assert int(jnp.argmax(pred.probabilities)) == int(jnp.argmin(fde))
+    assert float(aux["ranking_ce"]) < 0.3 * math.log(6)  # uniform scores give log 6
+    ranker_free = {k: v for k, v in params.items() if k != "ranking_head"}
+    mixture_weights = plain.apply(ranker_free, scene, None).probabilities
+    assert not np.allclose(pred.probabilities, mixture_weights, atol=1e-3)
 
 
 def test_loss_decreases_when_overfitting_two_scenes(scenes, tiny_model, train_step):

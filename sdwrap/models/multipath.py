@@ -168,6 +168,16 @@ class MultiPathConfig:
     # MR1 69.5 against 67.9% (mean of the three), so the SD twin and the small budget keep MPA's
     # mixture NLL.
     loss: str = "mixture"
+    # A second head scores the modes for the prediction's probabilities: an MLP over each mode's
+    # decoder embedding and mean trajectory, both behind a stop-gradient, trained by the
+    # cross-entropy towards the mode whose endpoint is closest to the ground truth. The
+    # mixture's own weights stay in the loss above, so the regression's gradients are those it
+    # has without the head. Why: under the mixture NLL MultiPath++-SD's weights are near uniform
+    # (top three 0.23 / 0.22 / 0.20) and its top mode's endpoint rank averages 1.70 (reproduce
+    # budget, 500 val scenes, 2026-12-22); the two losses that train the weights towards the
+    # closest mode, "winner_takes_all" and "mixture_with_classifier", also change the
+    # regression, and in the frame of C* that cost minADE (see above).
+    ranking_head: bool = False
 
     @property
     def history_size(self) -> int:
@@ -454,6 +464,8 @@ class Mixture:
     a: jax.Array
     b: jax.Array
     c: jax.Array
+    # (K,) the scores the prediction's probabilities come from: the ranking head's, else logits.
+    scores: jax.Array
 
 
 class MultiPathPP(nnx.Module):
@@ -489,6 +501,12 @@ class MultiPathPP(nnx.Module):
         self.decoder_mlp = MLP(
             (dd, *cfg.decoder_hidden, 5 * widths.num_future + 1), pre_activation=True, rngs=rngs
         )
+        if cfg.ranking_head:
+            self.ranking_head = MLP(
+                (dd + 2 * widths.num_future, *cfg.decoder_hidden, 1),
+                pre_activation=True,
+                rngs=rngs,
+            )
 
     def __call__(self, f: Features) -> Mixture:
         cfg = self.config
@@ -519,12 +537,18 @@ class MultiPathPP(nnx.Module):
         if cfg.covariance_bound is not None:
             bound = cfg.covariance_bound
             a, b, c = (bound * jnp.tanh(x / bound) for x in (a, b, c))
+        logits = out[:, 5 * tf]
+        scores = logits
+        if cfg.ranking_head:
+            seen = jax.lax.stop_gradient(jnp.concatenate([modes, out[:, : 2 * tf]], -1))
+            scores = self.ranking_head(seen)[:, 0]
         return Mixture(
-            logits=out[:, 5 * tf],
+            logits=logits,
             mean=out[:, : 2 * tf].reshape(-1, tf, 2),
             a=a,
             b=b,
             c=c,
+            scores=scores,
         )
 
     @staticmethod
@@ -855,7 +879,7 @@ def multipath_model(
         k = m.logits.shape[0]
         return Prediction(
             trajectories=m.mean * out_scale + out_mean,
-            probabilities=jax.nn.softmax(m.logits),
+            probabilities=jax.nn.softmax(m.scores),
             mode_mask=jnp.ones((k,), bool),
         )
 
@@ -864,21 +888,23 @@ def multipath_model(
         m = mixture(params, scene, rng)
         target = scene.future_xy[0]
         valid = scene.future_valid[0]
-        err = jnp.linalg.norm(m.mean * out_scale + out_mean - target[None], axis=-1)
-        count = jnp.maximum(jnp.sum(valid), 1)
-        ade = jnp.sum(jnp.where(valid[None], err, 0.0), -1) / count
+        ade, fde, _ = mode_errors(m.mean * out_scale + out_mean, target, valid)
+        endpoint_winner = jnp.argmin(jax.lax.stop_gradient(fde))
         normalised = (target - out_mean) / out_scale
         nll = mixture_nll(m, normalised, valid)
+        aux = {"nll": nll, "min_ade_m": jnp.min(ade)}
         if cfg.loss == "mixture":
-            return nll, {"nll": nll, "min_ade_m": jnp.min(ade)}
-        if cfg.loss == "mixture_with_classifier":
-            _, fde, _ = mode_errors(m.mean * out_scale + out_mean, target, valid)
-            winner = jnp.argmin(jax.lax.stop_gradient(fde))
-            total = mixture_with_classifier_loss(m, normalised, valid, winner)
-            return total, {"nll": nll, "min_ade_m": jnp.min(ade), "min_fde_m": jnp.min(fde)}
-        winner = jnp.argmin(jax.lax.stop_gradient(ade))
-        wta = winner_takes_all_nll(m, normalised, valid, winner)
-        return wta, {"nll": nll, "wta_nll": wta, "min_ade_m": jnp.min(ade)}
+            total = nll
+        elif cfg.loss == "mixture_with_classifier":
+            total = mixture_with_classifier_loss(m, normalised, valid, endpoint_winner)
+            aux["min_fde_m"] = jnp.min(fde)
+        else:
+            winner = jnp.argmin(jax.lax.stop_gradient(ade))
+            total = aux["wta_nll"] = winner_takes_all_nll(m, normalised, valid, winner)
+        if cfg.ranking_head:
+            aux["ranking_ce"] = -jax.nn.log_softmax(m.scores)[endpoint_winner]
+            total = total + aux["ranking_ce"]
+        return total, aux
 
     return Model(name="multipath", init=init, apply=apply, loss=loss, graph_fn=no_graph, config=cfg)
 
