@@ -7,7 +7,10 @@ Reads `<runs>/<model>/metrics.csv` (written by the training loop: validation aft
 and every `--eval_every` steps with `python experiments/train.py --eval_every=N`) and prints,
 per model, one row per validation: step, epoch, samples seen (step x batch size from run.json
 or the training config) and the chosen metrics, then the change over the last quarter of the
-samples seen, so it shows whether a curve still falls where the budget ends. A longer curve:
+samples seen, so it shows whether a curve still falls where the budget ends. A history-dropout
+row (`*_do`, the TV's history dropped in `tasks.HISTORY_DROPOUT` of its training samples) is
+also set beside its full-history twin at equal samples that carried the TV's history, when
+both runs are there. A longer curve:
 `python experiments/train.py --model=mpp --epochs=16 --eval_every=250 --workdir=runs/mpp_x4`.
 """
 
@@ -20,6 +23,7 @@ from pathlib import Path
 from absl import app, flags
 
 from sdwrap import benchmark, console, zoo
+from sdwrap.training import tasks
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("models", ["mpp", "lanegcn"], "run names under --runs")
@@ -51,9 +55,32 @@ def _batch_size(workdir: Path, name: str) -> int:
     return zoo.train_config(name).batch_size
 
 
+def against_full_history(name: str, rows, twin: str, twin_rows, size: int, metrics) -> str:
+    """The dropout run's validations beside its twin's where the twin had seen as many samples
+    as the dropout run had seen with the TV's history (the twin's validation nearest below)."""
+    share = 1.0 - tasks.HISTORY_DROPOUT
+    body = []
+    for step, epoch, m in rows:
+        with_history = step * size * share
+        earlier = [r for r in twin_rows if r[0] * size <= with_history]
+        if not earlier:
+            continue
+        t_step, t_epoch, t = earlier[-1]
+        body.append(
+            [str(epoch + 1), f"{with_history:,.0f}", str(t_epoch + 1)]
+            + [f"{m[k]:.3f} / {t[k]:.3f}" if k in m and k in t else "-" for k in metrics]
+        )
+    header = ["epoch", "samples with the TV history", f"{twin} epoch"]
+    header += [f"{k} ({name} / {twin})" for k in metrics]
+    return (
+        f"## {name} against {twin} at equal samples with the TV history\n\n"
+        + benchmark.markdown(header, body)
+    )
+
+
 def main(argv):
     del argv
-    parts = []
+    parts, curves = [], {}
     for name in FLAGS.models:
         workdir = zoo.run_dir(name, FLAGS.runs)
         path = workdir / "metrics.csv"
@@ -65,6 +92,7 @@ def main(argv):
             parts.append(f"## {name}: no validation rows in {path}")
             continue
         size = _batch_size(workdir, name)
+        curves[name] = (rows, size)
         body = [
             [str(step), str(epoch + 1), f"{step * size:,}",
              *(f"{m[k]:.3f}" if k in m else "-" for k in FLAGS.metrics)]
@@ -84,6 +112,11 @@ def main(argv):
             trend = f"change over the last quarter ({span}): {changes}"
         header = ["step", "epoch", "samples seen", *FLAGS.metrics]
         parts.append(f"## {name} ({path})\n\n{benchmark.markdown(header, body)}\n\n{trend}")
+    for name, (rows, size) in curves.items():
+        twin = name.removesuffix("_do")
+        if zoo.parse_model_name(name)[2] == "dropout" and twin in curves:
+            twin_rows = curves[twin][0]
+            parts.append(against_full_history(name, rows, twin, twin_rows, size, FLAGS.metrics))
     print("\n\n".join(parts))
 
 

@@ -298,6 +298,11 @@ def test_eval_every_adds_validations_inside_epochs_for_the_learning_curve(reader
     inside = {e * steps_per_epoch + i for e in (0, 1) for i in range(2, steps_per_epoch, 2)}
     assert set(steps) == ends | inside and steps == sorted(steps)
     assert all("top1_accuracy" in metrics for _, _, metrics in rows)
+    # A dropout run beside its twin at equal samples with the TV history (half of them).
+    dropout = [(10, 0, {"min_ade_m": 2.0}), (20, 1, {"min_ade_m": 1.5})]
+    full = [(5, 0, {"min_ade_m": 1.9}), (10, 1, {"min_ade_m": 1.2})]
+    table = learning_curves.against_full_history("mpp_do", dropout, "mpp", full, 4, ["min_ade_m"])
+    assert "| 1 | 20 | 1 | 2.000 / 1.900 |" in table and "| 2 | 40 | 2 | 1.500 / 1.200 |" in table
     (tmp_path / "metrics.csv").write_text("step,epoch,split,metric,value\nx,0,val,a,1\n")
     with pytest.raises(ValueError, match="metrics.csv:2"):
         learning_curves.validation_rows(tmp_path / "metrics.csv")
