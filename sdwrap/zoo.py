@@ -131,18 +131,13 @@ PAPER_TRAIN_CONFIGS = {
 # --config: the model size and the training budget it names.
 CONFIGS = ("small", "reproduce", "paper")
 MODEL_SIZES = {"small": "small", "reproduce": "small", "paper": "paper"}
-# Settings a budget changes on its model size, by (family, frame). At the reproduce budget the
-# Cartesian MultiPath++ rows (mpp, mpp_do, mpp_nh) train with the winner-takes-all loss and
-# MultiPath++-SD keeps the mixture NLL, each the better of the two measured (generator version
-# 4, the first 500 val scenes, 2026-12-22; the README's MultiPath++ section); MultiPath++-SD
-# adds the ranking head (`MultiPathConfig.ranking_head`, its only parameters beyond the size's)
-# for the probabilities the mixture NLL leaves near uniform.
-MODEL_OVERRIDES = {
-    "reproduce": {
-        ("mpp", "cartesian"): {"loss": "winner_takes_all"},
-        ("mpp", "sd"): {"ranking_head": True},
-    }
-}
+# Training-only settings a budget changes on its model size, by (family, frame): the parameters
+# are the same, so the model predicts alike. At the reproduce budget the Cartesian MultiPath++
+# rows (mpp, mpp_do, mpp_nh) train with the winner-takes-all loss and MultiPath++-SD keeps the
+# mixture NLL, each the better of the two measured (generator version 4, the first 500 val
+# scenes, 2026-12-22; the README's MultiPath++ section), and without the ranking head
+# (`MultiPathConfig.ranking_head`, measured there too).
+MODEL_OVERRIDES = {"reproduce": {("mpp", "cartesian"): {"loss": "winner_takes_all"}}}
 TRAIN_TABLES = {
     "small": TRAIN_CONFIGS, "reproduce": REPRODUCE_TRAIN_CONFIGS, "paper": PAPER_TRAIN_CONFIGS,
 }  # fmt: skip
@@ -178,7 +173,7 @@ def _check_config(config: str) -> None:
 
 def model(family: str, config: str = "small", frame: str = "cartesian") -> Model:
     """The named family's model at the size of `config` (`MODEL_SIZES`, with the budget's
-    `MODEL_OVERRIDES`), as trained in `frame`
+    training-only `MODEL_OVERRIDES`), as trained in `frame`
     (LaneGCN-SD supervises fewer actors, `lanegcn.sd_config`; its parameters are the same)."""
     _check_config(config)
     overrides = MODEL_OVERRIDES.get(config, {}).get((family, frame), {})

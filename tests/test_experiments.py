@@ -84,14 +84,13 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
         small, longer = zoo.train_config(family), zoo.train_config(family, "reproduce")
         assert longer.epochs > small.epochs and longer.batch_size == small.batch_size
         assert 0 < longer.lr_boundaries[0] < longer.epochs
-        # The same model but for `zoo.MODEL_OVERRIDES`: how it trains, and MultiPath++-SD's
-        # ranking head.
+        # The same model; the budget may change only how it trains (`zoo.MODEL_OVERRIDES`).
         for frame in ("cartesian", "sd"):
             reproduce = zoo.model(family, "reproduce", frame).config
             small = zoo.model(family, "small", frame).config
             changed = {k for k, v in vars(reproduce).items() if vars(small)[k] != v}
             assert changed == set(zoo.MODEL_OVERRIDES["reproduce"].get((family, frame), {}))
-            assert changed <= {"loss", "ranking_head"}
+            assert changed <= {"loss"}
         assert zoo.run_dir(family, tmp_path, "reproduce") == tmp_path / "reproduce" / family
     assert zoo.run_dir("mpp", tmp_path) == tmp_path / "mpp"
     # What each MultiPath++ row trains with, as its checkpoints record it: winner-takes-all for
@@ -101,8 +100,6 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
     assert {k for k, loss in losses.items() if loss == "winner_takes_all"} == {
         ("mpp", "reproduce"), ("mpp_do", "reproduce"), ("mpp_nh", "reproduce"),
     }  # fmt: skip
-    heads = {k for k in rows if zoo.task(*k).model_config.get("ranking_head")}
-    assert heads == {("mpp_sd", "reproduce")}
     # The lane scorer's budget is the same in both, so they share its run.
     assert zoo.run_dir("lane_scorer", tmp_path, "reproduce") == tmp_path / "lane_scorer"
     minutes = {n: zoo.estimated_train_minutes(n, "reproduce") for n in zoo.LEARNED}
