@@ -181,8 +181,8 @@ class MultiPathConfig:
     # head's training cross-entropy fell only from log 6 = 1.79 to 1.66 (the mean of the last
     # epoch), its probabilities stayed near uniform (top three 0.27 / 0.24 / 0.19), and the top
     # mode's rank went 1.70 -> 1.89 after greedy sampling (own heads 1.70 -> 1.85), MR1 56.8 ->
-    # 63.6%. (minADE 0.650 -> 0.687 m: the head leaves the regression's gradients alone but
-    # shifts part of the initial draw, so that is the spread of another initialisation.)
+    # 63.6%. (minADE 0.650 -> 0.687 m, not explained: the head leaves the regression's
+    # gradients alone, but shifts part of the initial draw and shares the gradient clip.)
     # Along C* the six modes are speed profiles (lateral endpoint spread under 1 m), and which
     # of them ends closest is barely in the features at this budget, so the head is off.
     ranking_head: bool = False
