@@ -85,8 +85,13 @@ REPRODUCE_TRAIN_CONFIGS = {
     "lanegcn_sd": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=8, lr_boundaries=(6,)),
     # MultiPath++ (winner-takes-all, `MODEL_OVERRIDES`): 32 epochs against 24 (2026-12-22, 500
     # val scenes): minADE 0.684 -> 0.691 m (within the epoch-to-epoch spread), MR1 60.0 ->
-    # 56.4%, top-1 rank 1.52 -> 1.44, in 49.5 min.
-    "mpp": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=32, lr_boundaries=(24,)),
+    # 56.4%, top-1 rank 1.52 -> 1.44, in 49.5 min. A second drop, x0.03 from epoch 28 (the
+    # same run to there): minADE 0.691 -> 0.654 m (0.49x CA's; the last four epochs
+    # 0.651-0.661, against 0.677-0.704), ORP 4.3 -> 4.2%, MR1 56.4 -> 57.8%, top-1 rank 1.44
+    # -> 1.46, in 53 min.
+    "mpp": dataclasses.replace(
+        TRAIN_CONFIGS["mpp"], epochs=32, lr_boundaries=(24, 28), lr_factors=(0.3, 0.03)
+    ),
     # MultiPath++-SD's loop is slower than MultiPath++'s (the small budget: 25 against 21 min
     # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
     "mpp_sd": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=20, lr_boundaries=(15,)),
@@ -95,14 +100,15 @@ REPRODUCE_TRAIN_CONFIGS = {
 # with other jobs on the machine for its first three epochs; the seven alone took 5.8 min
 # each) and LaneGCN-SD (2026-12-22: its 8 epochs in 58.9 min, the first, which builds every
 # scene's graph, in 10.8, the others in about 7 each with their validation) and MultiPath++
-# (2026-12-22: its 32 epochs in 49.5 min, with the winner-takes-all loss; 24 with the mixture
+# (2026-12-22: its 32 epochs in 49.5 min, with the winner-takes-all loss, and in 53 with the
+# second lr drop and the machine otherwise idle but for short evaluations; 24 with the mixture
 # NLL took 56.6 with a niced test suite sharing the machine, 24 with winner-takes-all 36.6) and
 # MultiPath++-SD (2026-12-22: its 20 epochs in 59.4 min, a test suite sharing the machine for
 # the last 23); the others
 # estimated from the small budget's minutes, in proportion to the epochs and scaled by the
 # 60 / 47 that LaneGCN's measurement came out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
-    "lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 59, "mpp": 50, "mpp_sd": 59,
+    "lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 59, "mpp": 53, "mpp_sd": 59,
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
