@@ -65,7 +65,7 @@ def against_full_history(name: str, rows, twin: str, twin_rows, size: int, metri
         earlier = [r for r in twin_rows if r[0] * size <= with_history]
         if not earlier:
             continue
-        t_step, t_epoch, t = earlier[-1]
+        _, t_epoch, t = earlier[-1]
         body.append(
             [str(epoch + 1), f"{with_history:,.0f}", str(t_epoch + 1)]
             + [f"{m[k]:.3f} / {t[k]:.3f}" if k in m and k in t else "-" for k in metrics]
@@ -115,8 +115,8 @@ def main(argv):
     for name, (rows, size) in curves.items():
         twin = name.removesuffix("_do")
         if zoo.parse_model_name(name)[2] == "dropout" and twin in curves:
-            twin_rows = curves[twin][0]
-            parts.append(against_full_history(name, rows, twin, twin_rows, size, FLAGS.metrics))
+            table = against_full_history(name, rows, twin, curves[twin][0], size, FLAGS.metrics)
+            parts.append(table)
     print("\n\n".join(parts))
 
 
