@@ -42,6 +42,52 @@ def test_lane_scorer_loss_decreases_and_val_is_scored(readers, tmp_path):
     assert json.loads((tmp_path / "run.json").read_text())["task"] == "lane_scorer"
 
 
+def _with_lines(example, lines_xy):
+    """`example` with a straight TV future along x and the centrelines `lines_xy` (n, M, 2)."""
+    c, scene = example.centrelines, example.scene
+    n_max, m = c.xy.shape[-3:-1]
+    xy = np.zeros((n_max, m, 2), np.float32)
+    xy[: len(lines_xy)] = lines_xy
+    steps = scene.future_xy.shape[-2]
+    future = np.asarray(scene.future_xy).copy()
+    future[0] = np.stack([np.arange(1, steps + 1, dtype=np.float32), np.zeros(steps)], -1)
+    valid = np.asarray(scene.future_valid).copy()
+    valid[0] = True
+    centrelines = c.replace(
+        xy=xy,
+        point_mask=np.ones((n_max, m), bool),
+        mask=np.arange(n_max) < len(lines_xy),
+    )
+    return example.replace(
+        scene=scene.replace(future_xy=future, future_valid=valid), centrelines=centrelines
+    )
+
+
+def test_the_lane_scorer_accuracy_on_distinct_choices_leaves_out_identical_lines(readers):
+    """Two lines that coincide where the TV goes are no choice: only a scene whose second-best
+    line is farther from the ground truth counts in `_distinct`."""
+    task, model = lane_scorer_task()
+    example = jax.tree.map(np.asarray, next(iter(readers[1])).example)
+    m = example.centrelines.xy.shape[-2]
+    x = np.linspace(-10.0, 110.0, m, dtype=np.float32)
+    straight = np.stack([x, np.zeros_like(x)], -1)
+    left = np.stack([x, np.where(x > 2.0, 0.02 * (x - 2.0) ** 2, 0.0)], -1)
+    params = task.init(jax.random.key(0), example, None)
+    evaluate = jax.jit(task.evaluate, static_argnums=2)
+    twins = evaluate(params, _with_lines(example, [straight, straight]), None)
+    assert twins["distinct_choice"] == 0.0
+    assert np.isnan(twins["top1_accuracy_distinct"])
+    assert np.isnan(twins["heading_baseline_accuracy_distinct"])
+    forked = _with_lines(example, [left, straight])
+    fork = evaluate(params, forked, None)
+    assert fork["distinct_choice"] == 1.0
+    assert fork["heading_baseline_accuracy_distinct"] == 1.0  # the straight line, index 1
+    scorer_picks = np.argmax(model.logits(params, forked.scene, forked.centrelines))
+    assert fork["top1_accuracy_distinct"] == float(scorer_picks == 1)
+    alone = evaluate(params, _with_lines(example, [straight]), None)
+    assert alone["distinct_choice"] == 0.0
+
+
 def test_resume_after_a_stop_gives_the_uninterrupted_parameters(readers, tmp_path):
     task, _ = lane_scorer_task()
     whole = train(task, readers[0], None, CONFIG, tmp_path / "whole")

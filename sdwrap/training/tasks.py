@@ -9,17 +9,27 @@ import jax
 import jax.numpy as jnp
 
 from sdwrap import aggregate, calibration, metrics
-from sdwrap.centrelines import training_centreline
+from sdwrap.centrelines import average_displacement, training_centreline
 from sdwrap.data.shards import Example
 from sdwrap.models.base import Model
 from sdwrap.models.lane_scorer import LaneScorerConfig, LaneScorerModel, heading_baseline
 from sdwrap.training.loop import Task, config_record
 from sdwrap.wrapper import frame_of_training_centreline, wrap_predict
 
+# Two centrelines whose mean distances to the ground truth differ by less than this are the same
+# choice: on the SUMO val split, in 84% of the scenes with several centrelines the second best
+# is within 5 cm of C* (branches that part beyond where the TV gets in 3 s), and which of them
+# is C* is the lower index, which the heading baseline's tie rule shares and the scorer cannot
+# see (2026-12-23).
+DISTINCT_CHOICE_M = 0.5
+
 
 def lane_scorer_task(config: LaneScorerConfig = LaneScorerConfig(), history_steps: int = 20):
     """Cross-entropy of p(C) against C*; evaluated as top-1 accuracy at picking C*, beside the
-    heading baseline (the centreline most aligned with the TV's heading) on the same scenes."""
+    heading baseline (the centreline most aligned with the TV's heading) on the same scenes:
+    on every scene, on those with several centrelines (`_multi`), and on those where the
+    choice is real, the second-best centreline more than `DISTINCT_CHOICE_M` farther from the
+    ground truth than C* (`_distinct`)."""
     model = LaneScorerModel(config, history_steps)
 
     def init(rng, example: Example, graph):
@@ -33,16 +43,22 @@ def lane_scorer_task(config: LaneScorerConfig = LaneScorerConfig(), history_step
     def evaluate(params, example: Example, graph):
         del graph
         scene, lines = example.scene, example.centrelines
+        displacement = average_displacement(lines, scene.future_xy[0], scene.future_valid[0])
         target = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
         picked = jnp.argmax(model.logits(params, scene, lines)) == target
         aligned = heading_baseline(scene, lines) == target
         several = jnp.sum(lines.mask) > 1
+        second = jnp.sort(displacement)[1] if displacement.shape[0] > 1 else jnp.inf
+        distinct = several & (second - displacement[target] > DISTINCT_CHOICE_M)
         return {
             "top1_accuracy": picked.astype(jnp.float32),
             "heading_baseline_accuracy": aligned.astype(jnp.float32),
             # The accuracies where there is a choice at all.
             "top1_accuracy_multi": jnp.where(several, picked, jnp.nan),
             "heading_baseline_accuracy_multi": jnp.where(several, aligned, jnp.nan),
+            "top1_accuracy_distinct": jnp.where(distinct, picked, jnp.nan),
+            "heading_baseline_accuracy_distinct": jnp.where(distinct, aligned, jnp.nan),
+            "distinct_choice": distinct.astype(jnp.float32),
             "num_centrelines": jnp.sum(lines.mask).astype(jnp.float32),
         }
 
