@@ -75,17 +75,17 @@ def test_the_lane_scorer_accuracy_on_distinct_choices_leaves_out_identical_lines
     params = task.init(jax.random.key(0), example, None)
     evaluate = jax.jit(task.evaluate, static_argnums=2)
     twins = evaluate(params, _with_lines(example, [straight, straight]), None)
-    assert twins["distinct_choice"] == 0.0
+    assert twins["distinct_choice"] == 0.0 and twins["distinct_choice_multi"] == 0.0
     assert np.isnan(twins["top1_accuracy_distinct"])
     assert np.isnan(twins["heading_baseline_accuracy_distinct"])
     forked = _with_lines(example, [left, straight])
     fork = evaluate(params, forked, None)
-    assert fork["distinct_choice"] == 1.0
+    assert fork["distinct_choice"] == 1.0 and fork["distinct_choice_multi"] == 1.0
     assert fork["heading_baseline_accuracy_distinct"] == 1.0  # the straight line, index 1
     scorer_picks = np.argmax(model.logits(params, forked.scene, forked.centrelines))
     assert fork["top1_accuracy_distinct"] == float(scorer_picks == 1)
     alone = evaluate(params, _with_lines(example, [straight]), None)
-    assert alone["distinct_choice"] == 0.0
+    assert alone["distinct_choice"] == 0.0 and np.isnan(alone["distinct_choice_multi"])
 
 
 def test_resume_after_a_stop_gives_the_uninterrupted_parameters(readers, tmp_path):

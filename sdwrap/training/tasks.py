@@ -17,10 +17,11 @@ from sdwrap.training.loop import Task, config_record
 from sdwrap.wrapper import frame_of_training_centreline, wrap_predict
 
 # Two centrelines whose mean distances to the ground truth differ by less than this are the same
-# choice: on the SUMO val split, in 84% of the scenes with several centrelines the second best
-# is within 5 cm of C* (branches that part beyond where the TV gets in 3 s), and which of them
-# is C* is the lower index, which the heading baseline's tie rule shares and the scorer cannot
-# see (2026-12-23).
+# choice: on the SUMO val split only 9.9% of the scenes with several centrelines have a second
+# line more than this farther from the ground truth than C* (the others are branches that part
+# beyond where the TV gets in 3 s), and among near-equal lines C* is the lower index, a tie rule
+# the heading baseline shares and the scorer cannot see (`experiments/train.py
+# --model=lane_scorer --resume` on a trained run prints these metrics; 2026-12-23).
 DISTINCT_CHOICE_M = 0.5
 
 
@@ -59,6 +60,7 @@ def lane_scorer_task(config: LaneScorerConfig = LaneScorerConfig(), history_step
             "top1_accuracy_distinct": jnp.where(distinct, picked, jnp.nan),
             "heading_baseline_accuracy_distinct": jnp.where(distinct, aligned, jnp.nan),
             "distinct_choice": distinct.astype(jnp.float32),
+            "distinct_choice_multi": jnp.where(several, distinct, jnp.nan),
             "num_centrelines": jnp.sum(lines.mask).astype(jnp.float32),
         }
 
