@@ -79,6 +79,10 @@ def _family(name: str) -> str:
 # about three quarters of the run.
 REPRODUCE_TRAIN_CONFIGS = {
     "lane_scorer": TRAIN_CONFIGS["lane_scorer"],
+    # A second drop, x0.01 from epoch 9 (as MultiPath++'s below; 2026-12-23, 500 val scenes,
+    # against the one-drop run of 2026-12-22): minADE 0.696 -> 0.693 m, ORP 3.0 -> 3.2%, MR1
+    # 60.8 -> 62.4%, in 58.3 min. LaneGCN is short of samples at this budget, not of a settled
+    # lr (its val minADE fell 0.769 -> 0.704 m with the first drop), so it keeps one.
     "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=10, lr_boundaries=(8,)),
     # LaneGCN-SD's loop is slower than LaneGCN's (1.5 against 1.8-1.9 steps/s): 10 epochs took
     # 75.8 min (2026-12-22), so it gets the 8 that fit the hour.
