@@ -45,7 +45,7 @@ def lane_scorer_task(config: LaneScorerConfig = LaneScorerConfig(), history_step
         del graph
         scene, lines = example.scene, example.centrelines
         displacement = average_displacement(lines, scene.future_xy[0], scene.future_valid[0])
-        target = training_centreline(lines, scene.future_xy[0], scene.future_valid[0])
+        target = jnp.argmin(displacement)  # C*, as `training_centreline` picks it
         picked = jnp.argmax(model.logits(params, scene, lines)) == target
         aligned = heading_baseline(scene, lines) == target
         several = jnp.sum(lines.mask) > 1
