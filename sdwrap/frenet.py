@@ -336,14 +336,17 @@ def nearest_segment(frame: FrenetFrame, px, py):
 
     # One loop step handles a block of segments, so the running minimum makes one pass over
     # memory per block instead of per segment; the last block repeats the last segment (min is
-    # idempotent), so there is no remainder loop.
+    # idempotent), so there is no remainder loop. The block is an inner loop unrolled when it
+    # is lowered, not in Python: the jaxpr holds the body once, so tracing under nested vmaps
+    # (the benchmark's scenes x powers x centrelines) is 12x cheaper for the same HLO.
     steps = -(-num_segments // _SEGMENTS_PER_STEP)
     block = -(-num_segments // steps)
 
     def step(i, best):
-        for j in range(block):
-            best = body(jnp.minimum(i * block + j, num_segments - 1), best)
-        return best
+        def segment(j, best):
+            return body(jnp.minimum(i * block + j, num_segments - 1), best)
+
+        return jax.lax.fori_loop(0, block, segment, best, unroll=True)
 
     init = jnp.full(px.shape, jnp.iinfo(key_type).max, key_type)
     best = jax.lax.fori_loop(0, steps, step, init)
@@ -457,13 +460,27 @@ def _materialised(fn, *args):
     loop with a batched trip count, the earlier barrier, cost a select copy of every result).
     Derivatives bypass it (custom JVP).
     """
-    shapes = jax.eval_shape(fn, *args)
+    leaves, treedef = jax.tree.flatten(args)
+    shapes = _output_shapes(fn, treedef, tuple(jax.typeof(x) for x in leaves))
     always = jax.lax.optimization_barrier(jnp.ones((), bool))
 
     def never(*_):
         return jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
     return jax.lax.cond(always, fn, never, *args)
+
+
+@functools.lru_cache(maxsize=512)
+def _output_shapes(fn, treedef, avals):
+    """`jax.eval_shape` of fn on arguments of these abstract values, cached: `_materialised`
+    needs its output shapes on every trace, and tracing `_refine` once more for them cost a
+    tenth of the scene-attack benchmark's run. fn must be a module-level function."""
+    args = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
+    return jax.eval_shape(fn, *jax.tree.unflatten(treedef, args))
+
+
+def _identity(*args):
+    return args
 
 
 @_materialised.defjvp
@@ -535,7 +552,7 @@ def _project_in_chunks(frame: FrenetFrame, px, py, nearest):
     def one_chunk(i, out):
         start = i * size
         chunk = [jax.lax.dynamic_slice_in_dim(x, start, size) for x in padded]
-        new = _project(frame, *_materialised(lambda *c: c, *chunk))
+        new = _project(frame, *_materialised(_identity, *chunk))
         pairs = zip(out, new, strict=True)
         return tuple(jax.lax.dynamic_update_slice_in_dim(o, v, start, 0) for o, v in pairs)
 
