@@ -297,11 +297,13 @@ def perturbed_metrics(
     original_edge_mask,
     *,
     config: AttackConfig = AttackConfig(),
+    edge_limit: jax.Array | int | None = None,
 ) -> dict[str, jax.Array]:
     """`metrics.prediction_metrics` of a prediction made in a perturbed scene, by scene-attack's
     protocol: displacement metrics against the perturbed scene's pseudo ground truth, off-road
     metrics (ORP, SOR, HOR) of the trajectories mapped back by `unshear` onto the ORIGINAL
-    drivable area (edges [..., E, 2, 2] and mask [..., E] of the unperturbed scene).
+    drivable area (edges [..., E, 2, 2] and mask [..., E] of the unperturbed scene;
+    `edge_limit` bounds the valid edges' indices, see `metrics.on_drivable_area`).
 
     `attack` may be a traced index (`attack_index`) and `power` a traced scalar, so that one
     compilation serves every attack and power.
@@ -311,7 +313,7 @@ def perturbed_metrics(
     out.update(
         metrics.off_road_metrics(
             back, prediction.probabilities, prediction.mode_mask, original_edges,
-            original_edge_mask,
+            original_edge_mask, edge_limit=edge_limit,
         )
     )  # fmt: skip
     return out

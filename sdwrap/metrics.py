@@ -42,6 +42,7 @@ from sdwrap.scene import Prediction, Scene
 
 __all__ = [
     "ade_at_min_fde",
+    "edge_limit_of",
     "hard_off_road",
     "mied",
     "min_ade",
@@ -326,8 +327,16 @@ def mied(trajectories: jax.Array, mode_mask: jax.Array) -> jax.Array:
 # Off-road tests.
 
 
+_BOUNDARY_BIT = 16
+
+
 def on_drivable_area(
-    points: jax.Array, edges: jax.Array, edge_mask: jax.Array, *, edge_chunk: int = 32
+    points: jax.Array,
+    edges: jax.Array,
+    edge_mask: jax.Array,
+    *,
+    edge_chunk: int = 32,
+    edge_limit: jax.Array | int | None = None,
 ) -> jax.Array:
     """Whether points lie on the drivable area, by the even-odd (crossing-number) rule.
 
@@ -337,14 +346,15 @@ def on_drivable_area(
     un-merged polygons would make their overlap count as outside. Ring orientation and order of
     edges do not matter.
 
-    Boundary convention: the drivable area is closed. A point on an edge (its cross product
-    with the edge exactly zero in floating point and inside the edge's bounding box), vertices
+    Boundary convention: the drivable area is closed. A point on an edge (the two products of
+    its cross product with the edge equal in floating point, and inside the edge's bounding
+    box), vertices
     included, is on the drivable area, as with `shapely.intersects_xy`. Away from edges the
     crossing test uses the half-open rule (an edge spans y in [min, max)), so a ray through a
     vertex is counted once.
 
-    Edges are scanned in chunks of `edge_chunk` with `lax.scan`, carrying a parity and an
-    on-boundary flag per point, so memory is O(points * edge_chunk) rather than
+    Edges are scanned in chunks of `edge_chunk` with a `lax.fori_loop`, carrying a parity and
+    an on-boundary flag per point, so memory is O(points * edge_chunk) rather than
     O(points * E).
 
     Args:
@@ -352,8 +362,13 @@ def on_drivable_area(
       edges: [E, 2, 2] boundary segments (edge, start/end, xy) [m], or [..., E, 2, 2] per example
         with leading dims broadcasting against the points' leading dims.
       edge_mask: [E] (or [..., E]) bool, valid edges; padded edges are ignored.
-      edge_chunk: static number of edges handled per scan step (32 was the fastest on CPU
-        for 32 x 180 points against 2048 edges: about 7 ms on 2 cores).
+      edge_chunk: static number of edges handled per scan step, below 2^15 (32 was the
+        fastest on CPU for 32 x 180 points against 2048 edges).
+      edge_limit: optional () int (may be traced): no valid edge has an index at or past it,
+        so the loop stops after the chunks below it and the padded slots beyond cost nothing.
+        A limit below a valid edge's index leaves that edge out. Under `jax.vmap` pass it
+        unbatched (one limit for the batch, e.g. the largest of its scenes): a batched limit
+        gives the same results but runs every scene to the batch's largest.
 
     Returns:
       [..., P] bool, True on the (closed) drivable area. All False when E = 0.
@@ -364,8 +379,10 @@ def on_drivable_area(
         raise ValueError(f"points have shape {points.shape}; expected (..., P, 2)")
     if edges.ndim < 3 or edges.shape[-2:] != (2, 2):
         raise ValueError(f"edges have shape {edges.shape}; expected (..., E, 2, 2)")
-    if edge_chunk < 1:
-        raise ValueError(f"edge_chunk is {edge_chunk}; expected a positive int")
+    if not 1 <= edge_chunk < 1 << (_BOUNDARY_BIT - 1):
+        raise ValueError(
+            f"edge_chunk is {edge_chunk}; expected a positive int below {1 << (_BOUNDARY_BIT - 1)}"
+        )
     mask = jnp.asarray(edge_mask).astype(bool)
     try:
         mask = jnp.broadcast_to(mask, edges.shape[:-2])
@@ -416,21 +433,45 @@ def on_drivable_area(
     px = points[..., :, 0, None]  # [..., P, 1]
     py = points[..., :, 1, None]
 
-    def step(carry, e):
+    def step(i, carry):
         parity, boundary = carry
+        e = (jax.lax.dynamic_index_in_dim(x, i, keepdims=False) for x in xs)
         e_ax, e_ay, e_by, e_dx, e_dy, x_lo, x_hi, y_lo, y_hi, valid = (v[..., None, :] for v in e)
-        cross = e_dx * (py - e_ay) - e_dy * (px - e_ax)  # > 0: point left of a->b
+        # The cross product of a->b with a->p (> 0: p left of a->b) as its two products,
+        # compared rather than subtracted: the sign and the zero test are those of the
+        # difference, and no fused multiply-add can round one product and not the other.
+        lhs = e_dx * (py - e_ay)
+        rhs = e_dy * (px - e_ax)
         spans = (py > e_ay) != (py > e_by)  # half-open in y; False for horizontal edges
         # For a spanning edge, the +x ray crosses it iff the point is on the side of a->b that
         # faces -x: left of an upward edge, right of a downward one.
-        crossing = valid & spans & ((cross > 0) == (e_dy > 0))
-        on_edge = valid & (cross == 0) & (px >= x_lo) & (px <= x_hi) & (py >= y_lo) & (py <= y_hi)
-        odd = (jnp.sum(crossing, axis=-1) % 2) == 1
-        return (parity ^ odd, boundary | jnp.any(on_edge, axis=-1)), None
+        crossing = valid & spans & ((lhs > rhs) == (e_dy > 0))
+        on_edge = valid & (lhs == rhs) & (px >= x_lo) & (px <= x_hi) & (py >= y_lo) & (py <= y_hi)
+        # One reduction for both: the chunk's crossings in the low bits, its boundary hits from
+        # bit 16 (`edge_chunk` is capped below 2^15). As two reductions, XLA recomputed the
+        # products in a second pass over the chunk (1.5x the time).
+        hits = crossing.astype(jnp.int32) + (on_edge.astype(jnp.int32) << _BOUNDARY_BIT)
+        count = jnp.sum(hits, axis=-1)
+        return parity ^ ((count & 1) == 1), boundary | (count >= 1 << _BOUNDARY_BIT)
 
+    if edge_limit is None:
+        steps = num_chunks
+    else:
+        limit = jnp.clip(jnp.asarray(edge_limit, jnp.int32), 0, num_edges)
+        steps = (limit + chunk - 1) // chunk
     init = (jnp.zeros(out_shape, bool), jnp.zeros(out_shape, bool))
-    (parity, boundary), _ = jax.lax.scan(step, init, xs)
+    parity, boundary = jax.lax.fori_loop(0, steps, step, init)
     return parity | boundary
+
+
+def edge_limit_of(edge_mask) -> int:
+    """The `edge_limit` of a batch, on the host: one past the last valid edge of any of its
+    scenes (edge_mask [..., E]); 0 without a valid edge."""
+    mask = np.asarray(edge_mask, bool)
+    if mask.ndim == 0:
+        raise ValueError("edge_mask is a scalar; expected (..., E)")
+    valid = mask.reshape(-1, mask.shape[-1]).any(axis=0)
+    return int(np.flatnonzero(valid)[-1]) + 1 if valid.any() else 0
 
 
 def on_drivable_area_exact(
@@ -459,7 +500,12 @@ def on_drivable_area_exact(
 
 
 def off_road_waypoints(
-    trajectories: jax.Array, edges: jax.Array, edge_mask: jax.Array, *, edge_chunk: int = 32
+    trajectories: jax.Array,
+    edges: jax.Array,
+    edge_mask: jax.Array,
+    *,
+    edge_chunk: int = 32,
+    edge_limit: jax.Array | int | None = None,
 ) -> jax.Array:
     """Whether each waypoint is off the drivable area (`~on_drivable_area`).
 
@@ -469,6 +515,7 @@ def off_road_waypoints(
         `on_drivable_area`); leading dims broadcast against the trajectories' `...`.
       edge_mask: [E] or [..., E] bool, valid edges.
       edge_chunk: static, see `on_drivable_area`.
+      edge_limit: optional bound on the valid edges' indices, see `on_drivable_area`.
 
     Returns:
       [..., K, T] bool, True off-road.
@@ -477,7 +524,7 @@ def off_road_waypoints(
     _check_trajectories(traj)
     shape = traj.shape
     flat = traj.reshape(shape[:-3] + (shape[-3] * shape[-2], 2))
-    on = on_drivable_area(flat, edges, edge_mask, edge_chunk=edge_chunk)
+    on = on_drivable_area(flat, edges, edge_mask, edge_chunk=edge_chunk, edge_limit=edge_limit)
     return ~on.reshape(on.shape[:-1] + shape[-3:-1])
 
 
@@ -635,6 +682,7 @@ def prediction_metrics(
     miss_threshold_m: float = 2.0,
     edge_chunk: int = 32,
     off_road: bool = True,
+    edge_limit: jax.Array | int | None = None,
 ) -> dict[str, jax.Array]:
     """All per-scene metrics of the TV (agent 0) for one scene or a batch of scenes.
 
@@ -651,6 +699,8 @@ def prediction_metrics(
       off_road: static; False leaves out 'orp', 'sor' and 'hor' (and the drivable-area test,
         the costly part), for a caller that checks the off-road metrics against another map
         with `off_road_metrics` (the scene attack checks them on the original one).
+      edge_limit: optional bound on the valid drivable edges' indices (`edge_limit_of`), see
+        `on_drivable_area`.
 
     Returns:
       dict of [...] arrays: 'min_ade', 'ade_at_min_fde', 'min_fde' [m], 'mr1' (0/1), 'orp'
@@ -688,13 +738,20 @@ def prediction_metrics(
     if off_road:
         out.update(off_road_metrics(
             traj, probabilities, mode_mask, scene.drivable_edges, scene.drivable_edge_mask,
-            edge_chunk=edge_chunk,
+            edge_chunk=edge_chunk, edge_limit=edge_limit,
         ))  # fmt: skip
     return out
 
 
 def off_road_metrics(
-    trajectories, probabilities, mode_mask, edges, edge_mask, *, edge_chunk: int = 32
+    trajectories,
+    probabilities,
+    mode_mask,
+    edges,
+    edge_mask,
+    *,
+    edge_chunk: int = 32,
+    edge_limit: jax.Array | int | None = None,
 ) -> dict[str, jax.Array]:
     """'orp', 'sor', 'hor' of `prediction_metrics` for trajectories [..., K, Tf, 2] against a
     drivable area given by its edges [..., E, 2, 2]: on its own, so that predictions made in a
@@ -703,7 +760,7 @@ def off_road_metrics(
     probabilities = _float(probabilities)
     mode_mask = jnp.asarray(mode_mask).astype(bool)
     one_hot, has_mode = top1_mode(probabilities, mode_mask)
-    off = off_road_waypoints(traj, edges, edge_mask, edge_chunk=edge_chunk)
+    off = off_road_waypoints(traj, edges, edge_mask, edge_chunk=edge_chunk, edge_limit=edge_limit)
     sor, hor = _sor_hor_from_off_road(_select_mode(off, one_hot), None)
     return {
         "orp": _orp_from_off_road(off, probabilities, mode_mask, None),

@@ -412,6 +412,69 @@ def test_on_drivable_area_batches_points_and_per_example_edges():
     np.testing.assert_array_equal(np.asarray(vmapped), per_scene)
 
 
+def test_an_edge_limit_past_the_last_valid_edge_gives_the_same_answer_and_one_short_does_not():
+    """`edge_limit` stops the loop after the chunks below it: at or past the last valid edge
+    the answer is the full one (also a limit inside a chunk, and per batch under vmap, with
+    scenes of different sizes), short of it the edges beyond are left out."""
+    rng = np.random.default_rng(7)
+    areas = [random_area(20), random_area(21)]
+    padded = [edges_of(a, pad_to=600, rng=rng) for a in areas]
+    edges = np.stack([e for e, _ in padded])
+    mask = np.stack([m for _, m in padded])
+    sizes = mask.sum(-1)
+    assert sizes[0] != sizes[1] and sizes.max() < 600
+    limit = metrics.edge_limit_of(mask)
+    assert limit == sizes.max()
+    points = np.stack(
+        [rng.uniform(a.bounds[:2], a.bounds[2:], (500, 2)) for a in areas]
+    ).astype(np.float32)
+    full = np.asarray(on_drivable_area(points, edges, mask))
+    assert 0.1 < full.mean() < 0.9
+    step = jax.jit(
+        jax.vmap(
+            lambda p, e, m, n: on_drivable_area(p, e, m, edge_chunk=32, edge_limit=n),
+            in_axes=(0, 0, 0, None),
+        )
+    )
+    for n in (limit, limit + 5, 600, 10_000):
+        np.testing.assert_array_equal(np.asarray(step(points, edges, mask, n)), full, str(n))
+    short = np.asarray(step(points, edges, mask, sizes.min() // 2))
+    assert (short != full).any()
+    # Not chunk-aligned: only the last valid edge's chunk is cut.
+    assert limit % 32 != 0
+    np.testing.assert_array_equal(
+        np.asarray(on_drivable_area(points[0], edges[0], mask[0], edge_limit=int(sizes[0]))),
+        full[0],
+    )
+    assert metrics.edge_limit_of(np.zeros((3, 8), bool)) == 0
+    assert metrics.edge_limit_of(np.eye(4, 8, 2, dtype=bool)) == 6
+    with pytest.raises(ValueError, match="edge_chunk"):
+        on_drivable_area(points[0], edges[0], mask[0], edge_chunk=1 << 15)
+
+
+def test_the_boundary_test_is_the_same_for_every_point_on_an_edge_line_whatever_the_fusion():
+    """A point on the boundary counts as drivable by the exact equality of the cross product's
+    two products. The midpoints of skewed float32 edges are on the line in float arithmetic
+    for some edges and not for others; the test must not depend on how XLA fuses (a fused
+    multiply-add rounds one product and not the other), so the jitted, vmapped and eager
+    answers agree, and agree with the float32 products computed in NumPy."""
+    rng = np.random.default_rng(11)
+    a = rng.uniform(-60, 60, (200, 2)).astype(np.float32)
+    b = (a + rng.uniform(-2, 2, (200, 2))).astype(np.float32)
+    edges = np.stack([a, b], 1)
+    mid = ((a + b) / np.float32(2)).astype(np.float32)
+    # Each edge twice: its crossings cancel, so a point is on the boundary or outside.
+    lhs = (b[:, 0] - a[:, 0]) * (mid[:, 1] - a[:, 1])
+    rhs = (b[:, 1] - a[:, 1]) * (mid[:, 0] - a[:, 0])
+    want = lhs == rhs
+    assert 0 < want.sum() < len(want)
+    one = lambda p, e: on_drivable_area(p[None], jnp.stack([e, e]), np.ones(2, bool))[0]  # noqa: E731
+    eager = np.array([bool(one(mid[i], edges[i])) for i in range(len(mid))])
+    jitted = np.asarray(jax.jit(jax.vmap(one))(mid, edges))
+    np.testing.assert_array_equal(eager, want)
+    np.testing.assert_array_equal(jitted, want)
+
+
 def test_no_drivable_edges_means_everything_is_off_road():
     points = np.zeros((3, 2), np.float32)
     got = on_drivable_area(points, np.zeros((0, 2, 2), np.float32), np.zeros(0, bool))
