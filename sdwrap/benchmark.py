@@ -34,7 +34,13 @@ import numpy as np
 from tqdm import tqdm
 
 from sdwrap import aggregate, attack, metrics
-from sdwrap.centrelines import CentrelineConfig, Centrelines, find_centrelines, training_centreline
+from sdwrap.centrelines import (
+    CentrelineConfig,
+    Centrelines,
+    find_centrelines,
+    search_inputs,
+    training_centreline,
+)
 from sdwrap.models.base import no_graph
 from sdwrap.scene import Prediction, Scene
 from sdwrap.training.data import stack_graphs
@@ -96,33 +102,40 @@ def predictions(entry: Entry, variants, prior: Prior | None, scene, lines, graph
 
 
 def make_original_step(entry: Entry, variants, prior: Prior | None):
-    """Jitted (scenes (B), lines (B), graphs (B)) -> {variant: {metric: (B,)}}."""
+    """Jitted (scenes (B), lines (B), graphs (B), edge limit ()) -> {variant: {metric: (B,)}};
+    the edge limit (`metrics.edge_limit_of` the batch's drivable edges) is one for the batch,
+    so the off-road tests stop at its largest scene's edges, not at the padded budget."""
 
-    def one(scene, lines, graph):
+    def one(scene, lines, graph, edge_limit):
         preds = predictions(entry, variants, prior, scene, lines, graph)
-        return {v: metrics.prediction_metrics(p, scene) for v, p in preds.items()}
+        return {
+            v: metrics.prediction_metrics(p, scene, edge_limit=edge_limit) for v, p in preds.items()
+        }
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
 
 
 def make_attack_step(
     entry: Entry, variants, prior: Prior | None, config: attack.AttackConfig | None = None
 ):
     """Jitted (perturbed scenes (S), their lines (S), graphs (S), attack index (), powers (S),
-    original drivable edges (S, E, 2, 2) and masks) -> {variant: {metric: (S,)}}; off-road
-    metrics are those of the predictions mapped back by the inverse shear, on the original map.
-    The attack is an argument, not a constant, so one compilation serves all three."""
+    original drivable edges (S, E, 2, 2) and masks, their edge limit ()) -> {variant: {metric:
+    (S,)}}; off-road metrics are those of the predictions mapped back by the inverse shear, on
+    the original map. The attack is an argument, not a constant, so one compilation serves all
+    three."""
 
     config = config or attack.convention_config(attack.DEFAULT_CONVENTION)
 
-    def one(scene, lines, graph, kind, power, edges, edge_mask):
+    def one(scene, lines, graph, kind, power, edges, edge_mask, edge_limit):
         preds = predictions(entry, variants, prior, scene, lines, graph)
         return {
-            v: attack.perturbed_metrics(p, scene, kind, power, edges, edge_mask, config=config)
+            v: attack.perturbed_metrics(
+                p, scene, kind, power, edges, edge_mask, config=config, edge_limit=edge_limit
+            )
             for v, p in preds.items()
         }
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, 0, 0, 0)))
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, 0, 0, 0, None)))
 
 
 def _find_all(scenes: Sequence[Scene], config: CentrelineConfig) -> list[Centrelines]:
@@ -311,11 +324,12 @@ def run(
         b = keep.size
         edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
         edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
+        limit = np.int32(metrics.edge_limit_of(scenes.drivable_edge_mask))
         power = np.tile(powers, b)
         for e in entries:
             graph = jax.tree.map(lambda x: np.repeat(x, g, axis=0), graphs[e.name])
             read = found if e.wrapped else unread
-            out = steps[e.name][1](flat, read, graph, kinds[a], power, edges, edge_mask)
+            out = steps[e.name][1](flat, read, graph, kinds[a], power, edges, edge_mask, limit)
             for v, m in out.items():
                 rows.setdefault((e.name, v, a), []).append(
                     {k: np.asarray(x).reshape(b, g)[keep] for k, x in m.items()}
@@ -330,9 +344,10 @@ def run(
             scenes, lines = batch.example.scene, fewest_centrelines(batch.example.centrelines)
             graphs = {e.name: batch_graphs(e, scenes, b) for e in entries}
             unread = _first_slots(lines, 1)
+            limit = np.int32(metrics.edge_limit_of(scenes.drivable_edge_mask))
             for e in entries:
                 original, _ = steps[e.name]
-                out = original(scenes, lines if e.wrapped else unread, graphs[e.name])
+                out = original(scenes, lines if e.wrapped else unread, graphs[e.name], limit)
                 for v, m in out.items():
                     rows.setdefault((e.name, v, ORIGINAL), []).append(
                         {k: np.asarray(x)[keep] for k, x in m.items()}
@@ -347,7 +362,11 @@ def run(
                 else:
                     cached_at = search_cache.path(flat) if search_cache is not None else None
                     found = search_cache.get(cached_at) if search_cache is not None else None
-                    searched = None if found is not None else search.submit(_unstack(flat, b * g))
+                    searched = (
+                        None
+                        if found is not None
+                        else search.submit(_unstack(search_inputs(flat), b * g))
+                    )
                 if pending is not None:  # evaluated while the workers search this attack
                     evaluate_attack(*pending)
                 pending = (a, scenes, keep, graphs, flat, found, searched, cached_at)

@@ -443,6 +443,27 @@ def _check_scene(scene: Scene) -> None:
     check_finite("scene.lane_xy", scene.lane_xy, scene.lane_point_mask)
 
 
+def search_inputs(scene: Scene) -> Scene:
+    """The part of a scene (any leading dims) that `find_centrelines` reads: the TV alone
+    (agent 0) and the lanes, without the other agents and the drivable area. The same search
+    result for a third of the bytes, for a caller that ships scenes to worker processes."""
+    tv = {
+        f: np.asarray(getattr(scene, f))[..., :1, :, :]
+        for f in ("agent_xy", "agent_velocity", "future_xy")
+    }
+    tv |= {
+        f: np.asarray(getattr(scene, f))[..., :1, :]
+        for f in ("agent_valid", "agent_heading", "future_valid")
+    }
+    tv |= {f: np.asarray(getattr(scene, f))[..., :1] for f in ("agent_type", "agent_mask")}
+    edges = np.asarray(scene.drivable_edges)
+    return scene.replace(
+        **tv,
+        drivable_edges=edges[..., :0, :, :],
+        drivable_edge_mask=np.asarray(scene.drivable_edge_mask)[..., :0],
+    )
+
+
 def find_centrelines(scene: Scene, config: CentrelineConfig = CentrelineConfig()) -> Centrelines:
     """Find the reference lines the TV could follow in one Cartesian TV-frame scene.
 

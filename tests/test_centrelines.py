@@ -591,6 +591,25 @@ def test_av2_sample_future_follows_a_found_centreline(av2_sample):
     assert min(worst) < 2.0
 
 
+def test_the_search_inputs_give_the_same_centrelines_in_fewer_bytes(av2_sample):
+    """`search_inputs` keeps what `find_centrelines` reads: the same search result on the real
+    sample, one scene or a batch of them (what the benchmark ships to its workers)."""
+    from sdwrap.centrelines import search_inputs
+
+    _, scene, found = av2_sample
+    scene = jax.tree.map(np.asarray, scene)
+    view = search_inputs(scene)
+    for name in ("xy", "point_mask", "mask", "lane_pieces", "is_fallback", "num_found"):
+        np.testing.assert_array_equal(
+            getattr(find_centrelines(view), name), getattr(found, name), err_msg=name
+        )
+    size = lambda s: sum(x.nbytes for x in jax.tree.leaves(s))  # noqa: E731
+    assert size(view) < size(scene) / 2
+    batch = jax.tree.map(lambda x: np.stack([x, x]), scene)
+    one = jax.tree.map(lambda x: x[1], search_inputs(batch))
+    np.testing.assert_array_equal(find_centrelines(one).xy, found.xy)
+
+
 def test_av2_sample_future_lies_on_the_drivable_area(av2_sample):
     scenario, scene, _ = av2_sample
     future = np.asarray(scene.future_xy[0])[np.asarray(scene.future_valid[0])]
