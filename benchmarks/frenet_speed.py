@@ -12,11 +12,12 @@ per-scene broadcasting); shapely 2's vectorised `line_locate_point` + interpolat
 baselines are timed on a subset of scenes and reported as rates. Errors are against the same
 transform in float64 (jax x64) and, for d, against the NumPy nearest-segment reference.
 
-    python benchmarks/frenet_speed.py [--scenes=64] [--points=2000] [--repeats=7]
+    python benchmarks/frenet_speed.py [--scenes=64] [--points=2000] [--repeats=15]
 """
 
 from __future__ import annotations
 
+import os
 import time
 
 import jax
@@ -33,7 +34,7 @@ flags.DEFINE_integer("scenes", 64, "scenes B")
 flags.DEFINE_integer("centrelines", 8, "centrelines per scene")
 flags.DEFINE_integer("vertices", 200, "vertices per centreline")
 flags.DEFINE_integer("points", 2000, "query points per scene")
-flags.DEFINE_integer("repeats", 7, "timed runs of the JAX rows (median reported)")
+flags.DEFINE_integer("repeats", 15, "timed calls of each JAX row, in turn (median reported)")
 flags.DEFINE_integer("baseline_scenes", 8, "scenes timed for the NumPy and shapely rows")
 flags.DEFINE_integer("seed", 0, "workload seed")
 
@@ -131,6 +132,20 @@ def _timed(fn, repeats):
     return float(np.median(times))
 
 
+def _interleaved(fns: dict, repeats: int) -> dict[str, list[float]]:
+    """Seconds per call of each function, timed in turn `repeats` times after a warm-up of
+    each: a change in the machine's load in the middle of the run reaches every row alike."""
+    for fn in fns.values():
+        fn()
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return times
+
+
 def main(_):
     rng = np.random.default_rng(FLAGS.seed)
     B, K, M, Q = FLAGS.scenes, FLAGS.centrelines, FLAGS.vertices, FLAGS.points
@@ -157,13 +172,23 @@ def main(_):
     compiled = forward.lower(pts, lines).compile()
     compile_s = time.perf_counter() - t0
     sd = compiled(pts, lines).block_until_ready()
-    t_fwd = _timed(lambda: compiled(pts, lines).block_until_ready(), FLAGS.repeats)
     inv_compiled = inverse.lower(sd, lines).compile()
-    t_inv = _timed(lambda: inv_compiled(sd, lines).block_until_ready(), FLAGS.repeats)
+    search_compiled = search.lower(pts, lines).compile()
+    load_before = os.getloadavg()[0]
+    jax_times = _interleaved(
+        {
+            "forward": lambda: compiled(pts, lines).block_until_ready(),
+            "stage 1": lambda: search_compiled(pts, lines).block_until_ready(),
+            "inverse": lambda: inv_compiled(sd, lines).block_until_ready(),
+        },
+        FLAGS.repeats,
+    )
+    load_after = os.getloadavg()[0]
+    t_fwd, t_search, t_inv = (
+        float(np.median(jax_times[k])) for k in ("forward", "stage 1", "inverse")
+    )
     naive_compiled = naive.lower(pts, lines).compile()
     t_naive = _timed(lambda: naive_compiled(pts, lines).block_until_ready(), 3)
-    search_compiled = search.lower(pts, lines).compile()
-    t_search = _timed(lambda: search_compiled(pts, lines).block_until_ready(), FLAGS.repeats)
 
     nb = min(FLAGS.baseline_scenes, B)
     t_np = _timed(lambda: [numpy_reference(pts64[b], lines64[b]) for b in range(nb)], 1)
@@ -187,20 +212,33 @@ def main(_):
 
     base_count = nb * K * Q
     np_rate = rate(t_np, base_count)
+
+    def spread(key):  # the slowest and fastest call, as rates
+        return f"{rate(max(jax_times[key])):.2f}-{rate(min(jax_times[key])):.2f}"
+
     rows = [
-        ("sdwrap.to_frenet (blocked packed-key fori + chunked refinement), f32", rate(t_fwd)),
-        ("  its stage 1 alone: packed-key nearest-segment search", rate(t_search)),
-        ("sdwrap.from_frenet (inverse), f32", rate(t_inv)),
-        ("naive JAX vmap + argmin, f32", rate(t_naive)),
-        ("NumPy nearest-segment broadcast, f64", np_rate),
-        ("shapely 2 line_locate_point + interpolate", rate(t_shp, base_count)),
-    ]
+        ("sdwrap.to_frenet (blocked packed-key fori + chunked refinement), f32", rate(t_fwd),
+         spread("forward")),
+        ("  its stage 1 alone: packed-key nearest-segment search", rate(t_search),
+         spread("stage 1")),
+        ("sdwrap.from_frenet (inverse), f32", rate(t_inv), spread("inverse")),
+        ("naive JAX vmap + argmin, f32", rate(t_naive), "-"),
+        ("NumPy nearest-segment broadcast, f64", np_rate, "-"),
+        ("shapely 2 line_locate_point + interpolate", rate(t_shp, base_count), "-"),
+    ]  # fmt: skip
     print(f"\nworkload: {B} scenes x {K} centrelines x {M} vertices, {Q} points/scene")
-    print(f"devices: {jax.devices()}, forward compile {compile_s:.2f} s\n")
-    print("| implementation | M proj/s | x NumPy |")
-    print("|---|---|---|")
-    for name, r in rows:
-        print(f"| {name} | {r:.2f} | {r / np_rate:.1f} |")
+    print(
+        f"devices: {jax.devices()}, {os.cpu_count()} CPUs, forward compile {compile_s:.2f} s, "
+        f"load average {load_before:.2f} before the timed JAX rows and {load_after:.2f} after"
+    )
+    print(
+        f"the JAX rows: median and min-max of {FLAGS.repeats} calls each, timed in turn; "
+        "the others: one pass over the baseline scenes\n"
+    )
+    print("| implementation | M proj/s (median) | min-max | x NumPy |")
+    print("|---|---|---|---|")
+    for name, r, minmax in rows:
+        print(f"| {name} | {r:.2f} | {minmax} | {r / np_rate:.1f} |")
     print(f"\n| accuracy (first {nb} scenes) | value |")
     print("|---|---|")
     near = np.abs(sd64[..., 1]) < 10.0
