@@ -445,8 +445,9 @@ def _check_scene(scene: Scene) -> None:
 
 def search_inputs(scene: Scene) -> Scene:
     """The part of a scene (any leading dims) that `find_centrelines` reads: the TV alone
-    (agent 0) and the lanes, without the other agents and the drivable area. The same search
-    result for a third of the bytes, for a caller that ships scenes to worker processes."""
+    (agent 0) and the lanes' points and links, without the other agents, the lane
+    orientations and the drivable area. The same search result for a third of the bytes, for
+    a caller that ships scenes to worker processes."""
     tv = {
         f: np.asarray(getattr(scene, f))[..., :1, :, :]
         for f in ("agent_xy", "agent_velocity", "future_xy")
@@ -459,6 +460,7 @@ def search_inputs(scene: Scene) -> Scene:
     edges = np.asarray(scene.drivable_edges)
     return scene.replace(
         **tv,
+        lane_orientation=np.asarray(scene.lane_orientation)[..., :0],
         drivable_edges=edges[..., :0, :, :],
         drivable_edge_mask=np.asarray(scene.drivable_edge_mask)[..., :0],
     )
