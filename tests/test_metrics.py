@@ -425,9 +425,9 @@ def test_an_edge_limit_past_the_last_valid_edge_gives_the_same_answer_and_one_sh
     assert sizes[0] != sizes[1] and sizes.max() < 600
     limit = metrics.edge_limit_of(mask)
     assert limit == sizes.max()
-    points = np.stack(
-        [rng.uniform(a.bounds[:2], a.bounds[2:], (500, 2)) for a in areas]
-    ).astype(np.float32)
+    points = np.stack([rng.uniform(a.bounds[:2], a.bounds[2:], (500, 2)) for a in areas]).astype(
+        np.float32
+    )
     full = np.asarray(on_drivable_area(points, edges, mask))
     assert 0.1 < full.mean() < 0.9
     step = jax.jit(
