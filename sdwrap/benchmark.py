@@ -314,7 +314,7 @@ def run(
     count = 0
     bar = tqdm(total=total, desc="scene attack", unit="scene", disable=not progress)
 
-    def evaluate_attack(a, scenes, keep, graphs, flat, found, searched, cached_at) -> None:
+    def evaluate_attack(a, scenes, keep, limit, graphs, flat, found, searched, cached_at) -> None:
         if found is None:
             found = searched()
             if search_cache is not None:
@@ -324,7 +324,6 @@ def run(
         b = keep.size
         edges = np.repeat(np.asarray(scenes.drivable_edges), g, axis=0)
         edge_mask = np.repeat(np.asarray(scenes.drivable_edge_mask), g, axis=0)
-        limit = np.int32(metrics.edge_limit_of(scenes.drivable_edge_mask))
         power = np.tile(powers, b)
         for e in entries:
             graph = jax.tree.map(lambda x: np.repeat(x, g, axis=0), graphs[e.name])
@@ -369,7 +368,7 @@ def run(
                     )
                 if pending is not None:  # evaluated while the workers search this attack
                     evaluate_attack(*pending)
-                pending = (a, scenes, keep, graphs, flat, found, searched, cached_at)
+                pending = (a, scenes, keep, limit, graphs, flat, found, searched, cached_at)
             categories.append(np.asarray(batch.example.category, np.int32)[keep])
             count += int(keep.sum())
             bar.update(int(keep.sum()))

@@ -348,10 +348,9 @@ def on_drivable_area(
 
     Boundary convention: the drivable area is closed. A point on an edge (the two products of
     its cross product with the edge equal in floating point, and inside the edge's bounding
-    box), vertices
-    included, is on the drivable area, as with `shapely.intersects_xy`. Away from edges the
-    crossing test uses the half-open rule (an edge spans y in [min, max)), so a ray through a
-    vertex is counted once.
+    box), vertices included, is on the drivable area, as with `shapely.intersects_xy`. Away
+    from edges the crossing test uses the half-open rule (an edge spans y in [min, max)), so a
+    ray through a vertex is counted once.
 
     Edges are scanned in chunks of `edge_chunk` with a `lax.fori_loop`, carrying a parity and
     an on-boundary flag per point, so memory is O(points * edge_chunk) rather than
@@ -362,7 +361,7 @@ def on_drivable_area(
       edges: [E, 2, 2] boundary segments (edge, start/end, xy) [m], or [..., E, 2, 2] per example
         with leading dims broadcasting against the points' leading dims.
       edge_mask: [E] (or [..., E]) bool, valid edges; padded edges are ignored.
-      edge_chunk: static number of edges handled per scan step, below 2^15 (32 was the
+      edge_chunk: static number of edges handled per loop step, below 2^15 (32 was the
         fastest on CPU for 32 x 180 points against 2048 edges).
       edge_limit: optional () int (may be traced): no valid edge has an index at or past it,
         so the loop stops after the chunks below it and the padded slots beyond cost nothing.
