@@ -1,7 +1,7 @@
 """The scene-attack benchmark's wall time against an earlier commit, side by side in one run.
 
     python benchmarks/scene_attack_speed.py [--baseline=HEAD~1] [--models=ca,ca_sd]
-        [--max_scenes=2000] [--rounds=1]
+        [--max_scenes=2000] [--rounds=1] [--compile_cache=cold|warm]
 
 Checks `--baseline` out into a temporary git worktree and runs `benchmarks/scene_attack.py
 --table=main --nofigures --notrain_missing` from it and from this checkout, alternately
@@ -11,6 +11,11 @@ each (the whole process: data, compilation, search and evaluation), the benchmar
 "s of evaluation", the speed-up, the load average before each run, and how far the two runs'
 results differ (largest absolute difference of any number in results.csv, per column), which
 is zero when a change only makes the same computation faster.
+
+JAX's persistent compilation cache (`sdwrap.compile_cache`) is kept apart per side: `cold` (the
+default) gives every run an empty one, so each compiles everything as on a fresh machine;
+`warm` fills each side's own cache with one untimed run first, so the timed runs load their
+compiled steps as a repeated benchmark run does. The machine's own cache is never read.
 """
 
 from __future__ import annotations
@@ -35,20 +40,30 @@ flags.DEFINE_integer("max_scenes", 2000, "scenes (--max_scenes of scene_attack.p
 flags.DEFINE_integer("rounds", 1, "runs of each side, alternating (the median is reported)")
 flags.DEFINE_string("data", "sumo:", "--data of scene_attack.py")
 flags.DEFINE_string("runs", "runs", "--runs of scene_attack.py (learned rows must be trained)")
+flags.DEFINE_enum(
+    "compile_cache", "cold", ["cold", "warm"],
+    "cold: every run compiles from an empty compilation cache; warm: each side's cache is "
+    "filled by one untimed run first",
+)  # fmt: skip
 
 ROOT = Path(__file__).resolve().parents[1]
 _EVALUATION = re.compile(r"(\d+) s of evaluation")
 
 
-def _run(tree: Path, out: Path) -> tuple[float, float]:
-    """(wall seconds, the benchmark's own evaluation seconds) of scene_attack.py in `tree`."""
+def _run(tree: Path, out: Path, compile_cache: Path) -> tuple[float, float]:
+    """(wall seconds, the benchmark's own evaluation seconds) of scene_attack.py in `tree`,
+    with its compilation cache in `compile_cache`."""
     command = [
         sys.executable, "benchmarks/scene_attack.py", "--table=main", "--nofigures",
         "--notrain_missing", "--noprogress", f"--models={','.join(FLAGS.models)}",
         f"--max_scenes={FLAGS.max_scenes}", f"--data={FLAGS.data}",
         f"--runs={Path(FLAGS.runs).resolve()}", f"--output_dir={out}",
     ]  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": str(tree)}  # the tree's own sdwrap, not the installed one
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(tree),  # the tree's own sdwrap, not the installed one
+        "JAX_COMPILATION_CACHE_DIR": str(compile_cache),  # JAX's own variable: any commit reads it
+    }
     began = time.perf_counter()
     done = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - began
@@ -106,10 +121,18 @@ def main(argv):
             (scratch / "shared").symlink_to(shared)  # the tests' and demos' ../shared
         try:
             times: dict[str, list[tuple[float, float, float]]] = {"baseline": [], "this": []}
+            sides = (("baseline", baseline), ("this", ROOT))
+            if FLAGS.compile_cache == "warm":
+                for side, tree in sides:
+                    _run(tree, scratch / f"{side}-warm-up", scratch / f"jax-{side}")
+                    print(f"{side}: compilation cache filled", flush=True)
             for r in range(FLAGS.rounds):
-                for side, tree in (("baseline", baseline), ("this", ROOT)):
+                for side, tree in sides:
+                    cache = scratch / (
+                        f"jax-{side}" if FLAGS.compile_cache == "warm" else f"jax-{side}-{r}"
+                    )
                     load = os.getloadavg()[0]
-                    wall, evaluation = _run(tree, scratch / f"{side}-{r}")
+                    wall, evaluation = _run(tree, scratch / f"{side}-{r}", cache)
                     times[side].append((wall, evaluation, load))
                     print(f"round {r + 1} {side}: {wall:.0f} s wall ({evaluation:.0f} s of "
                           f"evaluation), load {load:.2f}", flush=True)  # fmt: skip
@@ -124,7 +147,8 @@ def main(argv):
     this_eval = statistics.median(t[1] for t in times["this"])
     print(
         f"\n# scene_attack.py --models={','.join(FLAGS.models)} --max_scenes={FLAGS.max_scenes}, "
-        f"{os.cpu_count()} CPU cores, median of {FLAGS.rounds} run(s) each\n"
+        f"{os.cpu_count()} CPU cores, median of {FLAGS.rounds} run(s) each, "
+        f"{FLAGS.compile_cache} compilation cache\n"
     )
     print("| | baseline " + commit + " | this checkout | speed-up |")
     print("|---|---|---|---|")

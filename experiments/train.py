@@ -22,7 +22,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from sdwrap import attack, console, report, zoo
+from sdwrap import attack, compile_cache, console, report, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
@@ -168,4 +168,5 @@ def main(argv):
 
 if __name__ == "__main__":
     console.quiet_libraries()
+    compile_cache.enable()
     app.run(main)

@@ -303,9 +303,10 @@ def train_named(
 
 
 def _train_named_quietly(name: str, runs: str, config: str, progress: bool) -> None:
-    from sdwrap import console
+    from sdwrap import compile_cache, console
 
     console.quiet_libraries()
+    compile_cache.enable()  # the parent's directory, from the environment
     train_named(name, runs=runs, config=config, resume=True, progress=progress)
 
 
