@@ -142,19 +142,12 @@ PAPER_TRAIN_CONFIGS = {
 CONFIGS = ("small", "reproduce", "paper")
 MODEL_SIZES = {"small": "small", "reproduce": "small", "paper": "paper"}
 # Training-only settings a budget changes on its model size, by (family, frame): the parameters
-# are the same, so the model predicts alike. At the reproduce budget every MultiPath++ row
-# (mpp, mpp_do, mpp_nh, mpp_sd) trains with the winner-takes-all loss, without the ranking head
-# (`MultiPathConfig.ranking_head`); generator version 4, the first 500 val scenes, the README's
-# MultiPath++ section. For MultiPath++-SD (2026-12-23, 20 epochs each, the same data and seed)
-# it trades minADE 0.650 -> 0.693 m (1.06x the Cartesian row's) and MR1 56.8 -> 60.4% for a
-# most probable mode that ranks 1.48 instead of 1.70 after greedy sampling (1.45 along C*): the
-# mixture NLL's weights were near uniform, the cross-entropy towards the closest mode ranks.
-MODEL_OVERRIDES = {
-    "reproduce": {
-        ("mpp", "cartesian"): {"loss": "winner_takes_all"},
-        ("mpp", "sd"): {"loss": "winner_takes_all"},
-    }
-}
+# are the same, so the model predicts alike. At the reproduce budget the Cartesian MultiPath++
+# rows (mpp, mpp_do, mpp_nh) train with the winner-takes-all loss and MultiPath++-SD keeps the
+# mixture NLL, each the better of the two measured (generator version 4, the first 500 val
+# scenes, 2026-12-22; the README's MultiPath++ section), and without the ranking head
+# (`MultiPathConfig.ranking_head`, measured there too).
+MODEL_OVERRIDES = {"reproduce": {("mpp", "cartesian"): {"loss": "winner_takes_all"}}}
 TRAIN_TABLES = {
     "small": TRAIN_CONFIGS, "reproduce": REPRODUCE_TRAIN_CONFIGS, "paper": PAPER_TRAIN_CONFIGS,
 }  # fmt: skip

@@ -94,12 +94,11 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
         assert zoo.run_dir(family, tmp_path, "reproduce") == tmp_path / "reproduce" / family
     assert zoo.run_dir("mpp", tmp_path) == tmp_path / "mpp"
     # What each MultiPath++ row trains with, as its checkpoints record it: winner-takes-all for
-    # every row of the reproduce budget, the mixture NLL at the small one.
+    # the Cartesian rows of the reproduce budget, the mixture NLL along C* and at the small one.
     rows = [(n, c) for n in ("mpp", "mpp_do", "mpp_nh", "mpp_sd") for c in ("small", "reproduce")]
     losses = {(n, c): zoo.task(n, c).model_config["loss"] for n, c in rows}
     assert {k for k, loss in losses.items() if loss == "winner_takes_all"} == {
         ("mpp", "reproduce"), ("mpp_do", "reproduce"), ("mpp_nh", "reproduce"),
-        ("mpp_sd", "reproduce"),
     }  # fmt: skip
     # The lane scorer's budget is the same in both, so they share its run.
     assert zoo.run_dir("lane_scorer", tmp_path, "reproduce") == tmp_path / "lane_scorer"
