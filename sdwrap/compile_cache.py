@@ -29,13 +29,11 @@ MAX_BYTES = 2 << 30
 MIN_COMPILE_SECS = 1.0
 
 
-def enable(directory: str | Path | None = None) -> Path | None:
+def enable() -> Path | None:
     """Turn the cache on (see the module docstring); returns its directory, None when off."""
     if os.environ.get(ENV_SWITCH, "1").strip().lower() in ("0", "false", "no", "off"):
         return None
-    if directory is None:
-        directory = os.environ.get(ENV_DIR) or _default_directory()
-    path = Path(directory).expanduser()
+    path = Path(os.environ.get(ENV_DIR) or _default_directory()).expanduser()
     path.mkdir(parents=True, exist_ok=True)
     os.environ[ENV_DIR] = str(path)
     jax.config.update("jax_compilation_cache_dir", str(path))
