@@ -752,6 +752,12 @@ def scene_to_frenet(scene: Scene, centreline, mask=None) -> Scene:
     checks run on predictions mapped back to Cartesian coordinates. centreline (M, 2) and mask
     (M,) are checked as in `to_frenet`.
     """
+    return scene_and_frame(scene, centreline, mask)[0]
+
+
+def scene_and_frame(scene: Scene, centreline, mask=None) -> tuple[Scene, FrenetFrame]:
+    """`scene_to_frenet` and the `FrenetFrame` it used (origin at the TV), for a caller that maps
+    predictions back with `unproject`: building the frame again would double its cost."""
     fn, origin = "scene_to_frenet", scene.agent_xy[0, -1]
     xy, checked_mask, checked_origin = _frame_arguments(fn, centreline, mask, origin)
     _warn_if_far(fn, xy.dtype, {"centreline": centreline}, mask)
@@ -771,7 +777,7 @@ def scene_to_frenet(scene: Scene, centreline, mask=None) -> Scene:
     future_sd, _ = points(scene.future_xy, scene.future_valid)
     lane_sd, _ = points(scene.lane_xy, scene.lane_point_mask)
     curvature = jax.vmap(polyline_curvature)(scene.lane_xy, scene.lane_point_mask)
-    return scene.replace(
+    local = scene.replace(
         agent_xy=agent_sd,
         agent_heading=jnp.where(valid, wrap_angle(scene.agent_heading - ref_yaw), 0.0),
         agent_velocity=jnp.where(valid[..., None], velocity, 0.0),
@@ -780,3 +786,4 @@ def scene_to_frenet(scene: Scene, centreline, mask=None) -> Scene:
         lane_orientation=jnp.where(scene.lane_point_mask, curvature, 0.0),
         drivable_edge_mask=jnp.zeros_like(scene.drivable_edge_mask),
     )
+    return local, frame

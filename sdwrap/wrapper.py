@@ -39,9 +39,8 @@ class Candidates:
 
 def predict_in_frame(predict: Callable[[Scene], Prediction], scene: Scene, line, line_mask):
     """`predict` run on `scene` in the Frenet frame of one centreline, trajectories mapped back."""
-    local = frenet.scene_to_frenet(scene, line, line_mask)
+    local, frame = frenet.scene_and_frame(scene, line, line_mask)
     pred = predict(local)
-    frame = frenet.make_frame(line, line_mask, origin=scene.agent_xy[0, -1])
     shape = pred.trajectories.shape
     back, _ = frenet.unproject(frame, pred.trajectories.reshape(-1, 2))
     return pred.replace(trajectories=back.reshape(shape))

@@ -1,5 +1,7 @@
 """Frenet transform: analytic cases, round trips, conventions, batching, degenerate input."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -338,3 +340,10 @@ def test_scene_to_frenet_straightens_a_curved_road():
     kappa = np.asarray(local.lane_orientation)[np.asarray(scene.lane_point_mask)]
     assert np.median(kappa) == pytest.approx(1 / 30, rel=0.05)
     assert not np.asarray(local.drivable_edge_mask).any()
+    # The frame the wrapper maps predictions back with is the one `make_frame` builds at the TV.
+    local_again, frame = jax.jit(frenet.scene_and_frame)(scene, found.xy[0], found.point_mask[0])
+    make = jax.jit(lambda xy, m, tv: frenet.make_frame(xy, m, origin=tv))
+    expected = make(found.xy[0], found.point_mask[0], scene.agent_xy[0, -1])
+    same = functools.partial(np.testing.assert_allclose, rtol=1e-6, atol=1e-5)
+    jax.tree.map(same, frame, expected)
+    jax.tree.map(same, local_again, local)
