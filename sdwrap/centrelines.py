@@ -56,8 +56,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -199,31 +197,55 @@ def _smooth(xy: np.ndarray, passes: int) -> np.ndarray:
 # The lane graph of one scene.
 
 
-class _Lazy:
-    """`table[j]` computed by `make(j)` on first use: a walk reads a few dozen of a map's
-    hundreds of pieces, and a perturbed map is searched once (54 times per scene in the
-    benchmark), so building every piece up front was most of a search's time."""
-
-    def __init__(self, make: Callable[[int], Any]):
-        self._make, self._done = make, {}
-
-    def __getitem__(self, j: int):
-        if j not in self._done:
-            self._done[j] = self._make(j)
-        return self._done[j]
-
-
 class _LaneGraph:
     """Per-piece polylines (float64, repeats dropped; None for a piece with fewer than two
-    distinct points) and validated links of one scene, each built when first read."""
+    distinct points), lengths and validated links of one scene.
+
+    The tables come from one numpy pass over the padded (L, Pl) arrays: a perturbed map is
+    searched once (54 times per scene in the benchmark), and building pieces one by one in
+    Python was most of a search's time. A piece whose valid points are not a prefix of its
+    row, or that has repeated points to drop, is built on its own, as `_polyline` says.
+    """
 
     def __init__(self, lane_xy, lane_point_mask, lane_mask, successors, predecessors):
         self.lane_xy, self.lane_point_mask, self.lane_mask = lane_xy, lane_point_mask, lane_mask
         self.count = lane_xy.shape[0]
-        self.polylines = _Lazy(self._polyline)
-        self.successors = _Lazy(lambda j: self._links(successors, j))
-        self.predecessors = _Lazy(lambda j: self._links(predecessors, j))
-        self._lengths = _Lazy(lambda j: float(_arc(self.polylines[j])[-1]))
+        self._tables = {"successors": successors, "predecessors": predecessors}
+        self._polylines: dict[int, np.ndarray | None] = {}
+        self._lengths: dict[int, float] = {}
+        self._links: dict[tuple[str, int], list[int]] = {}
+        # Only the valid pieces (a third of the padded rows on the embedded data).
+        rows = np.flatnonzero(lane_mask)
+        valid = lane_point_mask[rows]
+        count = valid.sum(1)
+        prefix = ~np.any(valid[:, 1:] > valid[:, :-1], axis=1)
+        xy = lane_xy[rows]
+        # |step| as np.linalg.norm computes it (x^2 + y^2, then the root), without its
+        # reduction over a length-2 axis, which costs 5x more on these small arrays.
+        dx, dy = np.diff(xy[..., 0], axis=1), np.diff(xy[..., 1], axis=1)
+        step = np.sqrt(dx * dx + dy * dy)  # (rows, Pl - 1)
+        inner = np.arange(step.shape[1])[None] < (count - 1)[:, None]
+        repeats = np.any(inner & (step <= _MIN_STEP_M), axis=1)
+        # The common piece: its valid points lead its row and none repeats, so its polyline is
+        # that prefix and its length the running sum of the steps along it, as `_arc` adds them.
+        plain = prefix & ~repeats & (count >= 2)
+        if step.shape[1]:
+            arc = np.cumsum(np.where(inner, step, 0.0), axis=1)
+            lengths = arc[np.arange(len(rows)), np.maximum(count - 2, 0)]
+        else:
+            lengths = np.zeros(len(rows))
+        self._plain = dict.fromkeys(rows[plain].tolist())
+        self._count = dict(zip(rows.tolist(), count.tolist(), strict=True))
+        self._plain_lengths = dict(zip(rows.tolist(), lengths.tolist(), strict=True))
+        self._rows, self._valid, self._xy = rows, valid, xy
+
+    def polyline(self, j: int) -> np.ndarray | None:
+        if j not in self._polylines:
+            if j in self._plain:
+                self._polylines[j] = self.lane_xy[j, : self._count[j]]
+            else:
+                self._polylines[j] = self._polyline(j)
+        return self._polylines[j]
 
     def _polyline(self, j: int) -> np.ndarray | None:
         if not self.lane_mask[j]:
@@ -232,18 +254,34 @@ class _LaneGraph:
         pts = _drop_repeats(pts) if len(pts) else pts  # a valid piece with no valid point
         return pts if len(pts) >= 2 else None
 
-    def _links(self, table: np.ndarray, j: int) -> list[int]:
-        if self.polylines[j] is None:
-            return []
-        row = [int(k) for k in table[j] if 0 <= k < self.count]
-        return list(dict.fromkeys(k for k in row if self.polylines[k] is not None))
+    def is_piece(self, j: int) -> bool:
+        return j in self._plain or self.polyline(j) is not None
+
+    def links(self, table: str, j: int) -> list[int]:
+        """The valid pieces of `table` ("successors" / "predecessors") of piece j, in order."""
+        key = (table, j)
+        if key not in self._links:
+            if not self.is_piece(j):
+                self._links[key] = []
+            else:
+                row = [int(k) for k in self._tables[table][j] if 0 <= k < self.count]
+                self._links[key] = list(dict.fromkeys(k for k in row if self.is_piece(k)))
+        return self._links[key]
 
     def near_origin(self, radius: float) -> np.ndarray:
         """Indices of the valid pieces that may pass within `radius` of the origin (a cheap,
         generous bound over the padded arrays; the exact test is `_project_point`'s)."""
-        valid = self.lane_point_mask & self.lane_mask[:, None]
+        reach = radius + _NEAR_SLACK_M
+        valid, xy = self._valid, self._xy  # the valid pieces' rows
+        # First by the box around each piece's valid points, which holds all its segments:
+        # most pieces of a map are far from the TV.
+        x, y = xy[..., 0], xy[..., 1]
+        gap_x = np.maximum(np.where(valid, x, np.inf).min(1), -np.where(valid, x, -np.inf).max(1))
+        gap_y = np.maximum(np.where(valid, y, np.inf).min(1), -np.where(valid, y, -np.inf).max(1))
+        gap_x, gap_y = np.maximum(gap_x, 0.0), np.maximum(gap_y, 0.0)
+        near = gap_x * gap_x + gap_y * gap_y <= reach * reach
+        rows, valid, xy = self._rows[near], valid[near], xy[near]
         # The valid points of each piece first, in order, as `_polyline` chains them.
-        xy = self.lane_xy
         if np.any(valid[:, 1:] > valid[:, :-1]):  # not prefixes (rare): compact them
             order = np.argsort(~valid, axis=1, kind="stable")
             valid = np.take_along_axis(valid, order, 1)
@@ -262,13 +300,17 @@ class _LaneGraph:
         dist = np.where(valid[:, :-1] & valid[:, 1:], dist, np.inf)
         point = np.where(valid, np.linalg.norm(xy, axis=-1), np.inf)
         nearest = np.minimum(dist.min(1, initial=np.inf), point.min(1))
-        return np.flatnonzero(nearest <= radius + _NEAR_SLACK_M)
+        return rows[nearest <= reach]
 
     def length(self, j: int) -> float:
+        if j in self._plain:
+            return self._plain_lengths[j]
+        if j not in self._lengths:
+            self._lengths[j] = float(_arc(self.polyline(j))[-1])
         return self._lengths[j]
 
     def end_yaw(self, j: int) -> float:
-        poly = self.polylines[j]
+        poly = self.polyline(j)
         return _yaw(poly[-1] - poly[-2])
 
 
@@ -288,7 +330,7 @@ def _find_start(graph: _LaneGraph, heading: float, cfg: CentrelineConfig):
     candidates = []
     for j in graph.near_origin(cfg.max_start_distance_m):
         j = int(j)
-        poly = graph.polylines[j]
+        poly = graph.polyline(j)
         if poly is None:
             continue
         dist, arc, seg = _project_point(origin, poly)
@@ -325,7 +367,7 @@ def _walk_forward(graph: _LaneGraph, start: int, ahead0: float, cfg) -> list[_Se
         if ahead >= cfg.ahead_m:
             found.append(_Sequence(list(path), 0))
             return
-        nxt = [k for k in graph.successors[path[-1]] if k not in path]
+        nxt = [k for k in graph.links("successors", path[-1]) if k not in path]
         if not nxt:
             found.append(_Sequence(list(path), 0, straight_ahead_m=cfg.ahead_m - ahead))
             return
@@ -345,13 +387,13 @@ def _extend_backward(
     behind = behind0
     while behind < needed_m:
         first = seq.pieces[0]
-        preds = [k for k in graph.predecessors[first] if k not in seq.pieces]
+        preds = [k for k in graph.links("predecessors", first) if k not in seq.pieces]
         if not preds:
             seq.straight_behind_m = needed_m - behind
             return
         if len(preds) > 1 and len(history):
             score = {
-                k: float(np.mean(_distance_to_polyline(history, graph.polylines[k]))) for k in preds
+                k: float(np.mean(_distance_to_polyline(history, graph.polyline(k)))) for k in preds
             }
             preds = sorted(preds, key=lambda k: (score[k], k))
         else:
@@ -368,14 +410,14 @@ def _chain(graph: _LaneGraph, seq: _Sequence, start_arc: float):
     (arc start, arc end) on the polyline.
     """
     parts, spans, offset = [], [], 0.0
-    first = graph.polylines[seq.pieces[0]]
+    first = graph.polyline(seq.pieces[0])
     if seq.straight_behind_m > 0:
         direction = first[1] - first[0]
         direction /= np.linalg.norm(direction)
         parts.append((first[0] - seq.straight_behind_m * direction)[None])
     tv_arc = 0.0
     for pos, j in enumerate(seq.pieces):
-        poly = graph.polylines[j]
+        poly = graph.polyline(j)
         if parts and np.linalg.norm(parts[-1][-1] - poly[0]) <= _MIN_STEP_M:
             poly_part = poly[1:]
         else:
@@ -391,7 +433,7 @@ def _chain(graph: _LaneGraph, seq: _Sequence, start_arc: float):
         offset += length
         parts.append(poly_part)
     if seq.straight_ahead_m > 0:
-        last = graph.polylines[seq.pieces[-1]]
+        last = graph.polyline(seq.pieces[-1])
         direction = last[-1] - last[-2]
         direction /= np.linalg.norm(direction)
         parts.append((last[-1] + seq.straight_ahead_m * direction)[None])

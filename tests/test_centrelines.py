@@ -687,6 +687,21 @@ def test_av2_reader_offers_the_native_5s_plus_6s_window():
     assert scene.agent_xy.shape[1] == 50 and scene.future_xy.shape[1] == 60
 
 
+def _random_pieces(seed, repeats, holes, pieces=40, points=11):
+    """Random-walk lane pieces (padded points anywhere), optionally with a repeated point and
+    masked points inside a piece."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-15, 15, (pieces, 1, 2)) + np.cumsum(rng.normal(0, 2, (pieces, points, 2)), 1)
+    if repeats:
+        xy[:, 3] = xy[:, 2] + rng.uniform(-5e-7, 5e-7, (pieces, 2))
+    point_mask = np.arange(points)[None] < rng.integers(1, points + 1, pieces)[:, None]
+    if holes:
+        point_mask &= rng.random((pieces, points)) > 0.3
+    lane_mask = rng.random(pieces) > 0.1
+    xy[~point_mask] = rng.uniform(-1e3, 1e3, (int((~point_mask).sum()), 2))  # padding: anything
+    return xy, point_mask, lane_mask
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
@@ -703,20 +718,37 @@ def test_the_start_lane_prefilter_never_drops_a_piece_the_exact_test_accepts(
     masked points inside a piece (chained across by `_polyline`) too."""
     from sdwrap.centrelines import _LaneGraph, _project_point
 
-    rng = np.random.default_rng(seed)
-    pieces, points = 40, 11
-    xy = rng.uniform(-15, 15, (pieces, 1, 2)) + np.cumsum(rng.normal(0, 2, (pieces, points, 2)), 1)
-    if repeats:
-        xy[:, 3] = xy[:, 2] + rng.uniform(-5e-7, 5e-7, (pieces, 2))
-    point_mask = np.arange(points)[None] < rng.integers(1, points + 1, pieces)[:, None]
-    if holes:
-        point_mask &= rng.random((pieces, points)) > 0.3
-    lane_mask = rng.random(pieces) > 0.1
-    xy[~point_mask] = rng.uniform(-1e3, 1e3, (int((~point_mask).sum()), 2))  # padding: anything
-    none = np.full((pieces, 1), -1)
+    xy, point_mask, lane_mask = _random_pieces(seed, repeats, holes)
+    none = np.full((len(xy), 1), -1)
     graph = _LaneGraph(xy, point_mask, lane_mask, none, none)
     kept = set(graph.near_origin(radius).tolist())
-    for j in range(pieces):
-        poly = graph.polylines[j]
+    for j in range(len(xy)):
+        poly = graph.polyline(j)
         if poly is not None and _project_point(np.zeros(2), poly)[0] <= radius:
             assert j in kept, (j, _project_point(np.zeros(2), poly)[0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), repeats=st.booleans(), holes=st.booleans())
+def test_the_lane_graph_tables_equal_the_pieces_built_one_by_one(seed, repeats, holes):
+    """The polylines, lengths and links `_LaneGraph` reads from its one pass over the padded
+    arrays are bit for bit those of building each piece on its own (`_polyline`: valid points
+    chained, repeats dropped; `_arc`), on pieces with repeats, holes and too few points."""
+    from sdwrap.centrelines import _arc, _LaneGraph
+
+    xy, point_mask, lane_mask = _random_pieces(seed, repeats, holes)
+    rng = np.random.default_rng(seed + 1)
+    links = rng.integers(-1, len(xy) + 2, (len(xy), 3))  # -1 padding and out-of-range entries
+    graph = _LaneGraph(xy, point_mask, lane_mask, links, links[::-1])
+    for j in range(len(xy)):
+        built = graph._polyline(j)
+        poly = graph.polyline(j)
+        if built is None:
+            assert poly is None and graph.links("successors", j) == []
+            continue
+        np.testing.assert_array_equal(poly, built)
+        assert graph.length(j) == float(_arc(built)[-1])
+        for table, rows in (("successors", links), ("predecessors", links[::-1])):
+            expected = [int(k) for k in rows[j] if 0 <= k < len(xy)]
+            expected = [k for k in dict.fromkeys(expected) if graph._polyline(k) is not None]
+            assert graph.links(table, j) == expected
