@@ -219,6 +219,9 @@ def test_fork_dilated_lists_match_walks_and_the_packing_keeps_every_edge():
         expect_pre = {(u, v) for u in nodes for v in walks(pre0, u, 2**k)}
         assert pair_set(pairs[f"suc{k}"]) == expect_suc, k
         assert pair_set(pairs[f"pre{k}"]) == expect_pre, k
+        for name in (f"suc{k}", f"pre{k}"):  # sorted by (u, v), as the packing needs
+            u, v = (np.asarray(x, np.int64) for x in pairs[name])
+            assert np.all(np.diff(u * 10**6 + v) > 0), name
     # Every relation round-trips through the dense first-sender table plus the extra list.
     g = lanegcn_graph(scene, limits)
     for r, name in enumerate(limits.names):

@@ -174,21 +174,34 @@ def _scale0_pairs(scene: Scene, valid: np.ndarray, forward: bool) -> tuple[np.nd
     return np.concatenate([u_in, u_x]), np.concatenate([v_in, v_x])
 
 
-def _dilated(u: np.ndarray, v: np.ndarray, num_nodes: int, num_scales: int) -> list:
-    """[(u, v)] for A^(2^k), k = 0 .. num_scales - 1, sorted by (u, v); boolean products."""
-    mat = sparse.csr_matrix(
-        (np.ones(len(u), np.int32), (u, v)), shape=(num_nodes, num_nodes), dtype=np.int32
-    )
+def _dilated(pairs: list[tuple[np.ndarray, np.ndarray]], num_nodes: int, num_scales: int):
+    """Per adjacency (u, v) of `pairs`: [(u, v)] for A^(2^k), k = 0 .. num_scales - 1, sorted by
+    (u, v); boolean products.
+
+    The adjacencies are squared together, as the diagonal blocks of one sparse matrix: a power
+    of a block-diagonal matrix is the block-diagonal of the powers, and on these small graphs
+    scipy's per-call overhead, not the product, is the cost (pre and suc in one call: half).
+    """
+    offsets = num_nodes * np.arange(len(pairs))
+    u = np.concatenate([a + o for (a, _), o in zip(pairs, offsets, strict=True)])
+    v = np.concatenate([b + o for (_, b), o in zip(pairs, offsets, strict=True)])
+    size = num_nodes * len(pairs)
+    mat = sparse.csr_matrix((np.ones(len(u), np.int32), (u, v)), shape=(size, size), dtype=np.int32)
     mat.sum_duplicates()
     mat.data[:] = 1
-    out = []
+    out = [[] for _ in pairs]
     for k in range(num_scales):
         if k:
             mat = mat @ mat
             mat.data[:] = 1  # a boolean product: walk counts would overflow on ring roads
         mat.sort_indices()
-        coo = mat.tocoo()
-        out.append((coo.row.astype(np.int32), coo.col.astype(np.int32)))
+        # Rows in order, columns sorted within each: every block's pairs come out sorted.
+        rows = np.repeat(np.arange(size, dtype=np.int32), np.diff(mat.indptr))
+        cols = mat.indices.astype(np.int32)
+        block = rows // num_nodes
+        for i, o in enumerate(offsets):
+            inside = block == i
+            out[i].append((rows[inside] - o, cols[inside] - o))
     return out
 
 
@@ -291,9 +304,10 @@ def relation_pairs(scene: Scene, limits: GraphLimits) -> dict[str, tuple[np.ndar
     ctr, vec, valid = node_geometry(lane_xy, np.asarray(scene.lane_point_mask, bool))
     n = limits.num_nodes
     pairs = {}
-    for kind, forward in (("pre", False), ("suc", True)):
-        u, v = _scale0_pairs(scene, valid, forward)
-        for k, uv in enumerate(_dilated(u, v, n, limits.num_scales)):
+    kinds = (("pre", False), ("suc", True))
+    scale0 = [_scale0_pairs(scene, valid, forward) for _, forward in kinds]
+    for (kind, _), scales in zip(kinds, _dilated(scale0, n, limits.num_scales), strict=True):
+        for k, uv in enumerate(scales):
             pairs[f"{kind}{k}"] = uv
     pairs["left"] = _side_pairs(scene, ctr, vec, valid, scene.lane_left, limits.cross_dist_m)
     pairs["right"] = _side_pairs(scene, ctr, vec, valid, scene.lane_right, limits.cross_dist_m)
