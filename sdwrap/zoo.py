@@ -53,10 +53,11 @@ TRAIN_CONFIGS = {
     ),
 }  # fmt: skip
 # Wall minutes of each default budget, measured on 2 CPU cores with nothing else running
-# (generator version 4, 2026-12-20/21): the estimate a benchmark prints before it trains. The
-# DO and NH rows train like their Cartesian row.
+# (generator version 4, 2026-12-20/21; LaneGCN-SD 2026-12-23, since it supervises only the
+# actors along C*): the estimate a benchmark prints before it trains. The DO and NH rows train
+# like their Cartesian row.
 TRAIN_MINUTES_2_CORES = {
-    "lane_scorer": 4, "lanegcn": 14, "lanegcn_sd": 16, "mpp": 21, "mpp_sd": 25,
+    "lane_scorer": 4, "lanegcn": 14, "lanegcn_sd": 22, "mpp": 21, "mpp_sd": 25,
 }  # fmt: skip
 
 
