@@ -234,15 +234,15 @@ class _LaneGraph:
             lengths = arc[np.arange(len(rows)), np.maximum(count - 2, 0)]
         else:
             lengths = np.zeros(len(rows))
-        self._plain = dict.fromkeys(rows[plain].tolist())
-        self._count = dict(zip(rows.tolist(), count.tolist(), strict=True))
-        self._plain_lengths = dict(zip(rows.tolist(), lengths.tolist(), strict=True))
+        # The plain pieces' point counts, and their lengths as the first entries of the cache.
+        self._plain = dict(zip(rows[plain].tolist(), count[plain].tolist(), strict=True))
+        self._lengths.update(zip(rows[plain].tolist(), lengths[plain].tolist(), strict=True))
         self._rows, self._valid, self._xy = rows, valid, xy
 
     def polyline(self, j: int) -> np.ndarray | None:
         if j not in self._polylines:
             if j in self._plain:
-                self._polylines[j] = self.lane_xy[j, : self._count[j]]
+                self._polylines[j] = self.lane_xy[j, : self._plain[j]]
             else:
                 self._polylines[j] = self._polyline(j)
         return self._polylines[j]
@@ -303,8 +303,6 @@ class _LaneGraph:
         return rows[nearest <= reach]
 
     def length(self, j: int) -> float:
-        if j in self._plain:
-            return self._plain_lengths[j]
         if j not in self._lengths:
             self._lengths[j] = float(_arc(self.polyline(j))[-1])
         return self._lengths[j]
