@@ -53,6 +53,7 @@ UNWRAPPED = "-"
 WORST_IS_MAX = ("min_ade", "ade_at_min_fde", "min_fde", "mr1", "orp", "sor", "hor")
 # How a summary reduces an attack's G powers per scene (`Results.summary`).
 REDUCTIONS = ("worst", "worst_by_orp", "mean")
+ORP_TIE_DECIMALS = 5
 # Metrics of the most probable mode alone: undefined for an entry whose modes are not ranked.
 TOP1_METRICS = ("mr1_pct", "sor_pct", "hor_pct")
 
@@ -135,7 +136,21 @@ def make_attack_step(
             for v, p in preds.items()
         }
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, 0, 0, 0, None)))
+    def chunked(scene, lines, graph, kind, power, edges, edge_mask, edge_limit):
+        return jax.lax.map(
+            lambda x: one(x[0], x[1], x[2], kind, x[3], x[4], x[5], edge_limit),
+            (scene, lines, graph, power, edges, edge_mask),
+            batch_size=ATTACK_CHUNK,
+        )
+
+    return jax.jit(chunked)
+
+
+# The perturbed scenes of a batch (B x 18 powers) run ATTACK_CHUNK at a time: vmapped over all
+# of them at once, a model's temporaries are 18 times a batch's and the allocator maps them
+# fresh on every call (LaneGCN on 500 SUMO val scenes: 32 M page faults, 91 s of system time,
+# 147 s of evaluation; in chunks of 16: 1.1 M, 5 s, 90 s; CA and CA-SD 81 -> 79 s).
+ATTACK_CHUNK = 16
 
 
 def _find_all(scenes: Sequence[Scene], config: CentrelineConfig) -> list[Centrelines]:
@@ -256,7 +271,9 @@ class Results:
             raise ValueError(f"reduce {reduce!r}: expected one of {REDUCTIONS}")
         values = self.values[(entry, variant, setting)]
         if setting != ORIGINAL and reduce == "worst_by_orp":
-            orp = values["orp"]
+            # Rounded, so that powers whose ORP differs by float noise alone (all six modes off
+            # the road: a sum of probabilities 1 +- 1e-7) tie and the first of them is taken.
+            orp = np.round(values["orp"], ORP_TIE_DECIMALS)
             has = np.any(np.isfinite(orp), -1)
             at = np.argmax(np.where(np.isfinite(orp), orp, -np.inf), -1)
             values = {

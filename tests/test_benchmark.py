@@ -174,6 +174,22 @@ def test_worst_by_orp_takes_every_metric_at_the_highest_orp_power(smooth_turn_re
     assert {r["attack_convention"] for r in records} == {"scene_attack"}
 
 
+def test_worst_by_orp_breaks_ties_of_float_noise_at_the_first_power():
+    """Every mode off the road at several powers: ORP is a sum of probabilities, 1 +- 1e-7, so
+    the highest-ORP power was whichever rounding came out largest, and a chunked evaluation of
+    the same predictions picked another power and moved MR1 by a point."""
+    orp = np.array([[0.5, 1.0 - 6e-8, 1.0, 1.0 + 1e-7, 0.2]])
+    min_ade = np.array([[9.0, 1.0, 2.0, 3.0, 9.0]])
+    results = benchmark.Results(
+        values={("M", benchmark.UNWRAPPED, "smooth_turn"): {"orp": orp, "min_ade": min_ade}},
+        variants={"M": (benchmark.UNWRAPPED,)},
+        num_scenes=1,
+        lane_prior=False,
+    )
+    by_orp = results.summary("M", benchmark.UNWRAPPED, "smooth_turn", "worst_by_orp")
+    assert by_orp["min_ade_m"] == pytest.approx(1.0)
+
+
 def test_first_batches_hold_exactly_the_first_count_scenes(tiny_shards):
     """--max_scenes=500 in batches of 16 once evaluated 512 scenes: whole batches past the count."""
     reader = ShardReader(tiny_shards["val"])
