@@ -27,7 +27,7 @@ import shapely
 from absl import app, flags
 
 import sdwrap
-from sdwrap import console, frenet
+from sdwrap import console, frenet, huge_pages
 
 FLAGS = flags.FLAGS
 flags.DEFINE_integer("scenes", 64, "scenes B")
@@ -258,5 +258,6 @@ def main(_):
 
 
 if __name__ == "__main__":
+    huge_pages.reexec()
     console.quiet_libraries()
     app.run(main)

@@ -36,7 +36,7 @@ from pathlib import Path
 import jax
 from absl import app, flags
 
-from sdwrap import attack, benchmark, breakdown, compile_cache, console, report, zoo
+from sdwrap import attack, benchmark, breakdown, compile_cache, console, huge_pages, report, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.training.data import evaluation_shards, prepared_shards
@@ -220,6 +220,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    huge_pages.reexec()
     console.quiet_libraries()
     compile_cache.enable()
     app.run(main)

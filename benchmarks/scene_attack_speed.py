@@ -33,6 +33,8 @@ from pathlib import Path
 
 from absl import app, flags
 
+from sdwrap import huge_pages
+
 FLAGS = flags.FLAGS
 flags.DEFINE_string("baseline", "HEAD~1", "the commit to compare against (any git revision)")
 flags.DEFINE_list("models", ["ca", "ca_sd"], "rows (--models of scene_attack.py)")
@@ -163,4 +165,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    huge_pages.reexec()
     app.run(main)

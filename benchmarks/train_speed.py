@@ -41,7 +41,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from sdwrap import console, zoo
+from sdwrap import console, huge_pages, zoo
 from sdwrap.data.shards import ShardReader
 from sdwrap.training import loop
 from sdwrap.training.data import epoch_batches, prepared_shards
@@ -283,5 +283,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    huge_pages.reexec()
     console.quiet_libraries()
     app.run(main)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from sdwrap import aggregate, console, frenet
+from sdwrap import aggregate, console, frenet, huge_pages
 from sdwrap.data.shards import ShardReader
 from sdwrap.frenet import usable_centrelines
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
@@ -163,5 +163,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    huge_pages.reexec()
     console.quiet_libraries()
     app.run(main)
