@@ -83,8 +83,12 @@ REPRODUCE_TRAIN_CONFIGS = {
     # A second drop, x0.01 from epoch 9 (as MultiPath++'s below; 2026-12-23, 500 val scenes,
     # against the one-drop run of 2026-12-22): minADE 0.696 -> 0.693 m, ORP 3.0 -> 3.2%, MR1
     # 60.8 -> 62.4%, in 58.3 min. LaneGCN is short of samples at this budget, not of a settled
-    # lr (its val minADE fell 0.769 -> 0.704 m with the first drop), so it keeps one.
-    "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=10, lr_boundaries=(8,)),
+    # lr (its val minADE fell 0.769 -> 0.704 m with the first drop), so it keeps one. With huge
+    # pages (`sdwrap.huge_pages`) its loop is faster, and 13 epochs (drop after 10) took 46.4
+    # min against 10 (drop after 8) in 60 (2026-12-24, 500 val scenes): minADE 0.696 -> 0.662
+    # m (0.49x CA's), ORP 3.0 -> 2.6%, MR1 60.8 -> 59.4%, least-winning mode 2.6 -> 4.0%, top-1
+    # rank 1.48 -> 1.57. LaneGCN-DO and -NH take this schedule too (their README rows: 10).
+    "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=13, lr_boundaries=(10,)),
     # LaneGCN-SD's loop is slower than LaneGCN's (1.5 against 1.8-1.9 steps/s): 10 epochs took
     # 75.8 min (2026-12-22), so it gets the 8 that fit the hour.
     "lanegcn_sd": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=8, lr_boundaries=(6,)),
@@ -101,19 +105,20 @@ REPRODUCE_TRAIN_CONFIGS = {
     # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
     "mpp_sd": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=20, lr_boundaries=(15,)),
 }
-# Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-22: 66.5 min
-# with other jobs on the machine for its first three epochs; the seven alone took 5.8 min
-# each) and LaneGCN-SD (2026-12-22: its 8 epochs in 58.9 min, the first, which builds every
-# scene's graph, in 10.8, the others in about 7 each with their validation) and MultiPath++
+# Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 13
+# epochs in 46.4 min with huge pages, the end-of-run report included, nothing else running;
+# the 10 of 2026-12-22 took 66.5 min without them) and LaneGCN-SD (2026-12-22: its 8 epochs
+# in 58.9 min, the first, which builds every scene's graph, in 10.8, the others in about 7
+# each with their validation) and MultiPath++
 # (2026-12-22: its 32 epochs in 49.5 min, with the winner-takes-all loss, and in 53 with the
 # second lr drop and the machine otherwise idle but for short evaluations; 24 with the mixture
 # NLL took 56.6 with a niced test suite sharing the machine, 24 with winner-takes-all 36.6) and
 # MultiPath++-SD (2026-12-22: its 20 epochs in 59.4 min, a test suite sharing the machine for
 # the last 23); the others
 # estimated from the small budget's minutes, in proportion to the epochs and scaled by the
-# 60 / 47 that LaneGCN's measurement came out above its own such estimate.
+# 60 / 47 that LaneGCN's measurement of 2026-12-22 came out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
-    "lane_scorer": 4, "lanegcn": 60, "lanegcn_sd": 59, "mpp": 53, "mpp_sd": 59,
+    "lane_scorer": 4, "lanegcn": 47, "lanegcn_sd": 59, "mpp": 53, "mpp_sd": 59,
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
