@@ -116,6 +116,13 @@ def make_original_step(entry: Entry, variants, prior: Prior | None):
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
 
 
+# The perturbed scenes of a batch (B x 18 powers) run ATTACK_CHUNK at a time: vmapped over all
+# of them at once, a model's temporaries are 18 times a batch's and the allocator maps them
+# fresh on every call (LaneGCN on 500 SUMO val scenes: 32 M page faults, 91 s of system time,
+# 147 s of evaluation; in chunks of 16: 1.1 M, 5 s, 90 s; CA and CA-SD 81 -> 79 s).
+ATTACK_CHUNK = 16
+
+
 def make_attack_step(
     entry: Entry, variants, prior: Prior | None, config: attack.AttackConfig | None = None
 ):
@@ -144,13 +151,6 @@ def make_attack_step(
         )
 
     return jax.jit(chunked)
-
-
-# The perturbed scenes of a batch (B x 18 powers) run ATTACK_CHUNK at a time: vmapped over all
-# of them at once, a model's temporaries are 18 times a batch's and the allocator maps them
-# fresh on every call (LaneGCN on 500 SUMO val scenes: 32 M page faults, 91 s of system time,
-# 147 s of evaluation; in chunks of 16: 1.1 M, 5 s, 90 s; CA and CA-SD 81 -> 79 s).
-ATTACK_CHUNK = 16
 
 
 def _find_all(scenes: Sequence[Scene], config: CentrelineConfig) -> list[Centrelines]:

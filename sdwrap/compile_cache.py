@@ -29,9 +29,14 @@ MAX_BYTES = 2 << 30
 MIN_COMPILE_SECS = 1.0
 
 
+def switched_off(variable: str) -> bool:
+    """Whether the environment variable turns a default-on feature off (0, false, no, off)."""
+    return os.environ.get(variable, "1").strip().lower() in ("0", "false", "no", "off")
+
+
 def enable() -> Path | None:
     """Turn the cache on (see the module docstring); returns its directory, None when off."""
-    if os.environ.get(ENV_SWITCH, "1").strip().lower() in ("0", "false", "no", "off"):
+    if switched_off(ENV_SWITCH):
         return None
     path = Path(os.environ.get(ENV_DIR) or _default_directory()).expanduser()
     path.mkdir(parents=True, exist_ok=True)

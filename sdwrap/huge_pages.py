@@ -24,6 +24,8 @@ import platform
 import sys
 from pathlib import Path
 
+from sdwrap.compile_cache import switched_off
+
 ENV_SWITCH = "SDWRAP_HUGE_PAGES"
 TUNABLES = "GLIBC_TUNABLES"
 TUNABLE = "glibc.malloc.hugetlb=1"
@@ -50,7 +52,7 @@ def supported() -> bool:
 
 def wanted() -> bool:
     """Supported, not switched off, and not yet in this process's tunables."""
-    if os.environ.get(ENV_SWITCH, "1").strip().lower() in ("0", "false", "no", "off"):
+    if switched_off(ENV_SWITCH):
         return False
     current = os.environ.get(TUNABLES, "")
     return "glibc.malloc.hugetlb" not in current and supported()

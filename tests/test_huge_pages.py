@@ -23,13 +23,18 @@ _REPORT = (
 )
 
 
+def _env(**extra: str) -> dict[str, str]:
+    """This process's environment without the tunables or the switch, plus `extra`."""
+    drop = (huge_pages.TUNABLES, huge_pages.ENV_SWITCH)
+    return {k: v for k, v in os.environ.items() if k not in drop} | extra
+
+
 def _run(env_extra: dict[str, str], *args: str):
-    env = {
-        k: v for k, v in os.environ.items() if k not in (huge_pages.TUNABLES, "SDWRAP_HUGE_PAGES")
-    }
-    env.update(env_extra)
     proc = subprocess.Popen(
-        [sys.executable, "-c", _REPORT, *args], env=env, stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", _REPORT, *args],
+        env=_env(**env_extra),
+        stdout=subprocess.PIPE,
+        text=True,
     )
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0
@@ -76,9 +81,7 @@ def test_the_tunable_cuts_the_page_faults_of_a_call_with_large_temporaries():
     5 calls with 32 MiB of temporaries each)."""
 
     def faults(tunables: str | None) -> int:
-        env = {k: v for k, v in os.environ.items() if k != huge_pages.TUNABLES}
-        if tunables:
-            env[huge_pages.TUNABLES] = tunables
+        env = _env(**({huge_pages.TUNABLES: tunables} if tunables else {}))
         done = subprocess.run(
             [sys.executable, "-c", _FAULTS], env=env, capture_output=True, text=True, timeout=300
         )
