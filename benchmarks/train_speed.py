@@ -58,7 +58,12 @@ flags.DEFINE_integer("distinct", 8, "different batches the timed calls cycle thr
 flags.DEFINE_integer("rounds", 2, "measurements of each configuration, alternating (median)")
 flags.DEFINE_string("data", "sumo:", "SOURCE:PATH of the scenes")
 flags.DEFINE_string("split", "val", "split of --data")
-flags.DEFINE_string("one", "", "internal: MODE:FAMILY:CONFIG:BATCH, measured in this process")
+flags.DEFINE_list(
+    "paths", ["batch"],
+    "batch: the model's whole-batch functions where it has them (LaneGCN: the batch as one "
+    "flat graph, sdwrap.models.lanegcn_flat), else vmap; scene: vmap of the per-scene ones",
+)  # fmt: skip
+flags.DEFINE_string("one", "", "internal: MODE:FAMILY:CONFIG:BATCH[:PATH], measured here")
 
 WARMUP = 2
 
@@ -67,14 +72,16 @@ def _reader() -> ShardReader:
     return ShardReader(prepared_shards(FLAGS.data, FLAGS.split, progress=False))
 
 
-def _batches(task, reader: ShardReader, size: int, count: int) -> list:
+def _batches(task, reader: ShardReader, size: int, count: int, sizes_fn=None) -> list:
     """`count` different ModelBatches of `size` scenes, the loop's first batches (epoch 0 of
     seed 0), so that a step whose cost depends on the scenes is timed on the loop's data."""
     if len(reader) < size * count:
         raise ValueError(
             f"{FLAGS.data} {FLAGS.split} has {len(reader)} scenes, fewer than {count} x {size}"
         )
-    batches = epoch_batches(reader, size, seed=0, epoch=0, graph_fn=task.graph_fn)
+    batches = epoch_batches(
+        reader, size, seed=0, epoch=0, graph_fn=task.graph_fn, sizes_fn=sizes_fn
+    )
     return list(itertools.islice(batches, count))
 
 
@@ -98,12 +105,12 @@ def _sizes(batch) -> dict[str, float]:
     return out
 
 
-def _timed(fn, steps: int) -> tuple[float, list[float]]:
-    """(seconds of the first call, the timed seconds of `steps` calls after WARMUP more)."""
+def _timed(fn, steps: int, warmup: int = WARMUP) -> tuple[float, list[float]]:
+    """(seconds of the first call, the timed seconds of `steps` calls after `warmup` in all)."""
     began = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - began
-    for _ in range(WARMUP - 1):
+    for _ in range(warmup - 1):
         jax.block_until_ready(fn())
     times = []
     for _ in range(steps):
@@ -113,12 +120,15 @@ def _timed(fn, steps: int) -> tuple[float, list[float]]:
     return first, times
 
 
-def measure_one(mode: str, name: str, config: str, size: int, steps: int) -> dict:
+def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="batch") -> dict:
     """One measurement in this process (see the module docstring)."""
     reader = _reader()
     task = zoo.task(name, config)
     family, _, _ = zoo.parse_model_name(name)
-    batches = _batches(task, reader, size, FLAGS.distinct)
+    sizes_fn = None
+    if path == "batch":
+        sizes_fn = task.batch_sizes if mode == "train" else zoo.model(family, config).batch_sizes
+    batches = _batches(task, reader, size, FLAGS.distinct, sizes_fn)
     batch = batches[0]
     row = {"mode": mode, "model": name, "config": config, "batch": size, **_sizes(batch)}
     turn = itertools.count()
@@ -140,15 +150,21 @@ def measure_one(mode: str, name: str, config: str, size: int, steps: int) -> dic
         net = zoo.model(family, config)
         params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[0], batch.example.scene),
                           jax.tree.map(lambda x: x[0], batch.graph))  # fmt: skip
-        apply = jax.jit(jax.vmap(net.apply, in_axes=(None, 0, 0)))
+        if net.batch_apply is not None:
+            apply = jax.jit(net.batch_apply, static_argnums=3)
+        else:
+            apply = jax.jit(lambda p, s, g, _: jax.vmap(net.apply, in_axes=(None, 0, 0))(p, s, g))
 
         def call():
             b = batches[next(turn) % len(batches)]
-            return apply(params, b.example.scene, b.graph).trajectories
+            return apply(params, b.example.scene, b.graph, b.sizes).trajectories
 
     else:
         raise ValueError(f"mode {mode!r}: expected train or infer")
-    first, times = _timed(call, steps)
+    row["path"] = "batch" if any(b.sizes is not None for b in batches) else "scene"
+    # Every batch's sizes compile before the timed calls (a step compiles once per value).
+    warmup = len(batches) if row["path"] == "batch" else WARMUP
+    first, times = _timed(call, steps, warmup)
     median = statistics.median(times)
     row.update(
         compile_s=first - median,
@@ -206,11 +222,11 @@ def _load() -> str:
 def main(argv):
     del argv
     if FLAGS.one:
-        mode, name, config, size = FLAGS.one.split(":")
+        mode, name, config, size, *path = FLAGS.one.split(":")
         if mode == "loop":
             print(json.dumps(loop_rate(name, int(size))))
         else:
-            print(json.dumps(measure_one(mode, name, config, int(size), FLAGS.steps)))
+            print(json.dumps(measure_one(mode, name, config, int(size), FLAGS.steps, *path)))
         return
     _reader()  # prepare the shards once, before the timed processes
     print(f"# Training and inference throughput: {jax.default_backend()}, {_load()}")
@@ -219,18 +235,22 @@ def main(argv):
         f"--distinct={FLAGS.distinct}",
     ]  # fmt: skip
     jobs = [
-        f"{mode}:{name}:{config}:{size}"
+        f"{mode}:{name}:{config}:{size}:{path}"
         for name in FLAGS.models
         for config in FLAGS.configs
         for size in FLAGS.batches
         for mode in (("train", "infer") if name in zoo.FAMILIES else ("train",))
+        for path in FLAGS.paths
     ]
     if FLAGS.loop_steps and "small" in FLAGS.configs:
         jobs += [f"loop:{name}:small:{FLAGS.loop_steps}" for name in FLAGS.models]
         # The bare step at each loop's own batch size, for the loop / bare ratio.
         sizes = {n: zoo.train_config(n, "small").batch_size for n in FLAGS.models}
+        path = FLAGS.paths[0]
         jobs += [
-            f"train:{n}:small:{b}" for n, b in sizes.items() if f"train:{n}:small:{b}" not in jobs
+            f"train:{n}:small:{b}:{path}"
+            for n, b in sizes.items()
+            if f"train:{n}:small:{b}:{path}" not in jobs
         ]
     # Rounds alternate over the configurations, so that a slow spell of the machine does not
     # fall on one configuration only; each cell is the median over the rounds.
@@ -247,9 +267,9 @@ def main(argv):
         return statistics.median(values), min(values), max(values)
 
     print(
-        f"\n| mode | model | config | batch | samples/s (median of {FLAGS.rounds}, min-max) | "
-        "compile [s] | peak RSS [GB] | agents / slots | lane nodes / slots |\n"
-        "|---|---|---|---|---|---|---|---|---|"
+        f"\n| mode | model | config | batch | path | samples/s (median of {FLAGS.rounds}, "
+        "min-max) | compile [s] | peak RSS [GB] | agents / slots | lane nodes / slots |\n"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     for job in jobs:
         if job.startswith("loop:"):
@@ -257,7 +277,8 @@ def main(argv):
         r = results[job][0]
         rate, low, high = cell(job, "samples_per_s")
         print(
-            f"| {r['mode']} | {r['model']} | {r['config']} | {r['batch']} | {rate:.2f} "
+            f"| {r['mode']} | {r['model']} | {r['config']} | {r['batch']} | {r['path']} "
+            f"| {rate:.2f} "
             f"({low:.2f}-{high:.2f}) | {cell(job, 'compile_s')[0]:.1f} | "
             f"{max(x['peak_rss_gb'] for x in results[job]):.2f} | {r['agents']:.1f} / "
             f"{r['agent_slots']} | {r['lane_nodes']:.0f} / {r['lane_slots']} |"
@@ -270,7 +291,7 @@ def main(argv):
         for name in FLAGS.models:
             loop_job = f"loop:{name}:small:{FLAGS.loop_steps}"
             b = results[loop_job][0]["batch"]
-            bare_rate = cell(f"train:{name}:small:{b}", "samples_per_s")[0] / b
+            bare_rate = cell(f"train:{name}:small:{b}:{FLAGS.paths[0]}", "samples_per_s")[0] / b
             cells = []
             for key in ("loop_steps_per_s", "later_epochs_steps_per_s"):
                 if key not in results[loop_job][0]:

@@ -44,6 +44,14 @@ class Model:
     pool_loss(diagnostics with a batch axis, padding examples zeroed) -> the batch loss, for
       models whose loss is normalised over the whole batch rather than per scene (LaneGCN
       averages over all supervised actors of the batch); None: the mean of per-scene losses.
+    batch_sizes(numpy scenes, graphs) -> static sizes or None, batch_loss(params, scenes,
+      graphs, rngs, sizes), batch_apply(params, scenes, graphs, sizes): optional, for models that
+      run a batch faster as a whole than scene by scene (LaneGCN: the batch as one flat graph,
+      `lanegcn_flat`). `batch_sizes` runs on the host per batch (its value is hashable: a step
+      compiles once per value); the other two equal `jax.vmap` of `loss` / `apply` within float32
+      rounding, and are that vmap where sizes is None. The training step and the speed
+      benchmark use them; the wrapper, whose vmap over centrelines needs the per-scene
+      functions, does not.
     calibrate_probabilities: `apply`'s probabilities only rank the modes (scores not trained as
       a likelihood), so training fits them a temperature (`sdwrap.calibration`) that evaluation
       and the benchmark apply.
@@ -58,5 +66,8 @@ class Model:
     loss: Callable[[Params, Scene, Graph, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
     graph_fn: Callable[[Scene], Graph] = no_graph
     pool_loss: Callable[[dict[str, jax.Array]], jax.Array] | None = None
+    batch_sizes: Callable | None = None
+    batch_loss: Callable | None = None
+    batch_apply: Callable | None = None
     calibrate_probabilities: bool = False
     config: Any = None

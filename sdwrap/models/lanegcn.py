@@ -617,9 +617,28 @@ class LaneGCN(nnx.Module):
 
     def __call__(self, feats: Features, graph: LaneGraph, num_actors_out: int | None = None):
         cfg = self.cfg
-        actors = self.actor_net(feats.actor_feats)
         a_xy, a_mask = feats.actor_ctrs, feats.actor_mask
-        n_xy, n_mask = feats.node_ctrs, feats.node_mask
+        # Pairs are found once: positions do not change between layers. M2A's 6 m pairs are a
+        # subset of A2M's 7 m pairs, so one (node, actor) list serves both.
+        num_actors = a_mask.shape[0]
+        map_budget = cfg.map_pairs_per_actor * num_actors
+        a2m = radius_pairs(
+            feats.node_ctrs, feats.node_mask, a_xy, a_mask, map_radius_m(cfg), map_budget
+        )
+        actor_budget = cfg.actor_pairs_per_actor * num_actors
+        a2a = radius_pairs(a_xy, a_mask, a_xy, a_mask, cfg.actor2actor_dist_m, actor_budget)
+        reg, cls = self.forward(feats, graph, a2m, a2a, num_actors_out)
+        dropped = sum(jnp.maximum(q.wanted - q.valid.shape[0], 0) for q in (a2m, a2a))
+        return reg, cls, dropped
+
+    def forward(self, feats: Features, graph: LaneGraph, a2m: Pairs, a2a: Pairs,
+                num_actors_out: int | None = None):  # fmt: skip
+        """The network over given distance pairs: (node, actor) within `map_radius_m` and
+        (actor, actor) within actor2actor_dist_m. Any set of nodes and actors, one scene's or a
+        whole batch's as one graph (`lanegcn_flat`)."""
+        cfg = self.cfg
+        actors = self.actor_net(feats.actor_feats)
+        a_xy, n_xy = feats.actor_ctrs, feats.node_ctrs
 
         nodes = self.map_input_out(jax.nn.relu(self.map_input(n_xy)))
         nodes = nodes + self.map_seg_out(jax.nn.relu(self.map_seg(feats.node_feats)))
@@ -627,12 +646,6 @@ class LaneGCN(nnx.Module):
         for i in range(cfg.map_layers):
             nodes = getattr(self, f"map_fuse{i}")(nodes, graph)
 
-        # Pairs are found once: positions do not change between layers. M2A's 6 m pairs are a
-        # subset of A2M's 7 m pairs, so one (node, actor) list serves both.
-        num_actors = a_mask.shape[0]
-        map_radius = max(cfg.actor2map_dist_m, cfg.map2actor_dist_m)
-        map_budget = cfg.map_pairs_per_actor * num_actors
-        a2m = radius_pairs(n_xy, n_mask, a_xy, a_mask, map_radius, map_budget)
         nodes = self.a2m_meta(jnp.concatenate([nodes, feats.node_meta], axis=-1))
         for i in range(cfg.fusion_layers):
             nodes = getattr(self, f"a2m_att{i}")(nodes, n_xy, actors, a_xy, a2m)
@@ -642,18 +655,19 @@ class LaneGCN(nnx.Module):
         m2a = swap_within(a2m, n_xy, a_xy, cfg.map2actor_dist_m)
         for i in range(cfg.fusion_layers):
             actors = getattr(self, f"m2a_att{i}")(actors, a_xy, nodes, n_xy, m2a)
-        actor_budget = cfg.actor_pairs_per_actor * num_actors
-        a2a = radius_pairs(a_xy, a_mask, a_xy, a_mask, cfg.actor2actor_dist_m, actor_budget)
         for i in range(cfg.fusion_layers):
             actors = getattr(self, f"a2a_att{i}")(actors, a_xy, actors, a_xy, a2a)
-        dropped = sum(jnp.maximum(q.wanted - q.valid.shape[0], 0) for q in (a2m, a2a))
 
         a_heading = feats.actor_heading
         if num_actors_out is not None:
             actors, a_xy = actors[:num_actors_out], a_xy[:num_actors_out]
             a_heading = a_heading[:num_actors_out]
-        reg, cls = self.pred_net(actors, a_xy, a_heading)
-        return reg, cls, dropped
+        return self.pred_net(actors, a_xy, a_heading)
+
+
+def map_radius_m(cfg: LaneGCNConfig) -> float:
+    """The radius of the one (node, actor) pair list A2M and M2A share."""
+    return max(cfg.actor2map_dist_m, cfg.map2actor_dist_m)
 
 
 def _relations(cfg: LaneGCNConfig) -> tuple[str, ...]:
@@ -689,7 +703,9 @@ def sideways_move(future_xy, future_valid, agent_xy_now):
     return jnp.where(last >= 0, jnp.abs(y_end - agent_xy_now[:, 1]), 0.0)
 
 
-def lanegcn_loss_terms(reg, cls, gt, has, actor_mask, cfg: LaneGCNConfig) -> dict[str, jax.Array]:
+def lanegcn_loss_terms(
+    reg, cls, gt, has, actor_mask, cfg: LaneGCNConfig, segments=None, num_segments: int = 0
+) -> dict[str, jax.Array]:
     """The official loss's sums and counts for one scene.
 
     reg (A, K, Tf, 2), cls (A, K), gt (A, Tf, 2), has (A, Tf), actor_mask (A,). Every actor with a
@@ -697,8 +713,16 @@ def lanegcn_loss_terms(reg, cls, gt, has, actor_mask, cfg: LaneGCNConfig) -> dic
     the mode k* with the smallest error at the actor's last valid step gets the smooth-L1
     regression; where that error is below `cls_threshold_m`, each mode more than `cls_ignore_m`
     worse is pushed `margin` below k*'s score by a hinge. Returns cls_sum, cls_count (active
-    hinges), reg_sum, reg_count (valid actor steps).
+    hinges), reg_sum, reg_count (valid actor steps); with `segments` (A,) int, the scene of each
+    actor of a batch flattened into one list (`lanegcn_flat`), each as (num_segments,) per-scene
+    sums.
     """
+
+    def total(per_actor):
+        if segments is None:
+            return jnp.sum(per_actor)
+        return jax.ops.segment_sum(per_actor, segments, num_segments=num_segments)
+
     num_future = has.shape[-1]
     has = has.astype(bool) & actor_mask.astype(bool)[:, None]
     last = has + 0.1 * jnp.arange(num_future) / num_future
@@ -717,16 +741,16 @@ def lanegcn_loss_terms(reg, cls, gt, has, actor_mask, cfg: LaneGCNConfig) -> dic
         & (dist - best_dist[:, None] > cfg.cls_ignore_m)
     )
     active = considered & (margin < cfg.margin)
-    cls_sum = jnp.sum(jnp.where(active, cfg.margin - margin, 0.0))
+    cls_sum = total(jnp.sum(jnp.where(active, cfg.margin - margin, 0.0), axis=-1))
 
     best_reg = jnp.take_along_axis(reg, best[:, None, None, None], axis=1)[:, 0]  # (A, Tf, 2)
     steps = has & actor_ok[:, None]
-    reg_sum = jnp.sum(jnp.where(steps[..., None], _smooth_l1(best_reg - gt), 0.0))
+    reg_error = jnp.where(steps[..., None], _smooth_l1(best_reg - gt), 0.0)
     return {
         "cls_sum": cls_sum,
-        "cls_count": jnp.sum(active).astype(reg.dtype),
-        "reg_sum": reg_sum,
-        "reg_count": jnp.sum(steps).astype(reg.dtype),
+        "cls_count": total(jnp.sum(active, axis=-1).astype(reg.dtype)),
+        "reg_sum": total(jnp.sum(reg_error, axis=(-2, -1))),
+        "reg_count": total(jnp.sum(steps, axis=-1).astype(reg.dtype)),
     }
 
 
@@ -737,9 +761,38 @@ def pooled_loss(terms: dict[str, jax.Array], cfg: LaneGCNConfig) -> jax.Array:
     diagnostics) the sums and counts are pooled over the batch first, which is the official
     normalisation (over all actors of the batch).
     """
-    cls = jnp.sum(terms["cls_sum"]) / (jnp.sum(terms["cls_count"]) + 1e-10)
-    reg = jnp.sum(terms["reg_sum"]) / (jnp.sum(terms["reg_count"]) + 1e-10)
-    return cfg.cls_coef * cls + cfg.reg_coef * reg
+    sums = {k: jnp.sum(terms[k]) for k in ("cls_sum", "cls_count", "reg_sum", "reg_count")}
+    return scene_loss(sums, 0, cfg)[0]
+
+
+def supervised_actors(cfg: LaneGCNConfig, feats: Features, is_tv, future_xy, future_valid):
+    """Which actors the loss trains on (`supervise_*` of the config); `is_tv` marks the TVs,
+    future_xy (A, Tf, 2) / future_valid (A, Tf) are the actors' futures. Per actor, so it serves
+    one scene or a batch's actors flattened into one list."""
+    supervised = feats.actor_mask
+    if not cfg.supervise_all_actors:
+        supervised = supervised & is_tv
+    if cfg.supervise_heading_max_rad is not None:
+        along = jnp.cos(feats.actor_heading) >= math.cos(cfg.supervise_heading_max_rad)
+        supervised = supervised & (along | is_tv)
+    if cfg.supervise_sideways_max_m is not None:
+        move = sideways_move(future_xy, future_valid, feats.actor_ctrs)
+        supervised = supervised & ((move <= cfg.supervise_sideways_max_m) | is_tv)
+    return supervised
+
+
+def scene_loss(terms: dict[str, jax.Array], dropped, cfg: LaneGCNConfig):
+    """(loss, diagnostics) of a scene from its `lanegcn_loss_terms`; elementwise, so per-scene
+    terms of a batch, (B,) each, give (B,) losses and diagnostics."""
+    cls_loss = terms["cls_sum"] / (terms["cls_count"] + 1e-10)
+    reg_loss = terms["reg_sum"] / (terms["reg_count"] + 1e-10)
+    total = cfg.cls_coef * cls_loss + cfg.reg_coef * reg_loss
+    diagnostics = dict(terms)
+    diagnostics["loss"] = total
+    diagnostics["cls_loss"] = cls_loss
+    diagnostics["reg_loss"] = reg_loss
+    diagnostics["pairs_dropped"] = jnp.asarray(dropped).astype(total.dtype)
+    return total, diagnostics
 
 
 # ----------------------------------------------------------------------------------------------
@@ -747,7 +800,8 @@ def pooled_loss(terms: dict[str, jax.Array], cfg: LaneGCNConfig) -> jax.Array:
 
 
 def lanegcn_model(
-    config: str | LaneGCNConfig = "paper", scene_config: SceneConfig = SceneConfig()
+    config: str | LaneGCNConfig = "paper",
+    scene_config: SceneConfig = SceneConfig(),
 ) -> Model:
     """LaneGCN as a `Model` (pure functions over one scene; vmap for batches).
 
@@ -765,6 +819,9 @@ def lanegcn_model(
       LaneGCN has no dropout.
     graph_fn(numpy scene) -> `LaneGraph`, padded to the budgets of `graph_limits(scene_config)`.
     """
+    # The flat batch path builds on this module's layers and features.
+    from sdwrap.models import lanegcn_flat
+
     cfg = get_config(config)
     limits = graph_limits(
         scene_config, cfg.num_scales, cfg.extra_edges_per_node, cfg.cross_dist_m, cfg.max_lanes
@@ -799,27 +856,72 @@ def lanegcn_model(
         scene = model_view(scene, graph, cfg.max_agents)
         feats = featurize(scene)
         reg, cls, dropped = bind(params)(feats, graph)
-        supervised = feats.actor_mask
-        is_tv = jnp.arange(supervised.shape[0]) == 0
-        if not cfg.supervise_all_actors:
-            supervised = supervised & is_tv
-        if cfg.supervise_heading_max_rad is not None:
-            along = jnp.cos(feats.actor_heading) >= math.cos(cfg.supervise_heading_max_rad)
-            supervised = supervised & (along | is_tv)
-        if cfg.supervise_sideways_max_m is not None:
-            move = sideways_move(scene.future_xy, scene.future_valid, scene.agent_xy[:, -1])
-            supervised = supervised & ((move <= cfg.supervise_sideways_max_m) | is_tv)
+        is_tv = jnp.arange(feats.actor_mask.shape[0]) == 0
+        supervised = supervised_actors(cfg, feats, is_tv, scene.future_xy, scene.future_valid)
         terms = lanegcn_loss_terms(reg, cls, scene.future_xy, scene.future_valid, supervised, cfg)
-        total = pooled_loss(terms, cfg)
-        diagnostics = dict(terms)
-        diagnostics["loss"] = total
-        diagnostics["cls_loss"] = terms["cls_sum"] / (terms["cls_count"] + 1e-10)
-        diagnostics["reg_loss"] = terms["reg_sum"] / (terms["reg_count"] + 1e-10)
-        diagnostics["pairs_dropped"] = dropped.astype(total.dtype)
-        return total, diagnostics
+        return scene_loss(terms, dropped, cfg)
 
     def graph_fn(scene):
         return lanegcn_graph(scene, limits)
+
+    def features(scenes, graphs):
+        check_graph(graphs, limits)
+        views = jax.vmap(model_view, in_axes=(0, 0, None))(scenes, graphs, cfg.max_agents)
+        return jax.vmap(featurize)(views), views
+
+    @jax.jit
+    def _counts(scenes, graphs):
+        return lanegcn_flat.counts(features(scenes, graphs)[0], graphs, cfg)
+
+    def batch_sizes(scenes, graphs):
+        """Host side, per batch: the `FlatSizes` of its flat lists, or None where a scene
+        overflows its own pair budget (the batch then runs scene by scene)."""
+        totals, fits = jax.device_get(_counts(scenes, graphs))
+        if not fits:
+            return None
+        batch, num_actors = scenes.agent_mask.shape[:2]
+        if cfg.max_agents is not None:
+            num_actors = min(num_actors, cfg.max_agents)
+        return lanegcn_flat.bucketed_sizes(
+            totals, cfg, batch, limits.num_nodes, num_actors, graphs.extra_mask.shape[-1]
+        )
+
+    def batch_loss(params, scenes, graphs, rngs, sizes=None):
+        if sizes is None:
+            return jax.vmap(loss, in_axes=(None, 0, 0, 0))(params, scenes, graphs, rngs)
+        if scenes.future_xy.shape[-2] != cfg.num_future:
+            raise ValueError(
+                f"scene has {scenes.future_xy.shape[-2]} future steps, "
+                f"LaneGCNConfig.num_future={cfg.num_future}"
+            )
+        feats, views = features(scenes, graphs)
+        batch, num_actors = feats.actor_mask.shape
+        flat = lanegcn_flat.flatten(feats, graphs, sizes, cfg)
+        reg, cls = bind(params).forward(flat.feats, flat.graph, flat.a2m, flat.a2a)
+        position = flat.actors.position
+        future_xy = lanegcn_flat.take_rows(views.future_xy, position)
+        future_valid = lanegcn_flat.take_rows(views.future_valid, position)
+        is_tv = flat.actors.valid & (position % num_actors == 0)
+        supervised = supervised_actors(cfg, flat.feats, is_tv, future_xy, future_valid)
+        terms = lanegcn_loss_terms(
+            reg, cls, future_xy, future_valid, supervised, cfg,
+            segments=position // num_actors, num_segments=batch,
+        )  # fmt: skip
+        return scene_loss(terms, jnp.zeros(batch), cfg)
+
+    def batch_apply(params, scenes, graphs, sizes=None) -> Prediction:
+        if sizes is None:
+            return jax.vmap(apply, in_axes=(None, 0, 0))(params, scenes, graphs)
+        feats, _ = features(scenes, graphs)
+        batch, num_actors = feats.actor_mask.shape
+        flat = lanegcn_flat.flatten(feats, graphs, sizes, cfg)
+        reg, cls = bind(params).forward(flat.feats, flat.graph, flat.a2m, flat.a2a)
+        tv = flat.actors.index[jnp.arange(batch) * num_actors]
+        return Prediction(
+            trajectories=reg[tv],
+            probabilities=jax.nn.softmax(cls[tv]),
+            mode_mask=jnp.ones(cls[tv].shape, bool),
+        )
 
     return Model(
         name="lanegcn",
@@ -828,6 +930,9 @@ def lanegcn_model(
         loss=loss,
         graph_fn=graph_fn,
         pool_loss=lambda terms: pooled_loss(terms, cfg),
+        batch_sizes=batch_sizes,
+        batch_loss=batch_loss,
+        batch_apply=batch_apply,
         # The max-margin term leaves scores only `margin` apart: a softmax over them is not a
         # likelihood.
         calibrate_probabilities=True,

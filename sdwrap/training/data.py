@@ -30,10 +30,13 @@ from sdwrap.scene import SceneConfig
 
 @struct.dataclass
 class ModelBatch:
-    """What a jitted step receives: B examples and their host-side model graphs (or None)."""
+    """What a jitted step receives: B examples, their host-side model graphs (or None) and the
+    batch's static sizes for a model that runs it whole (`Model.batch_sizes`; None: scene by
+    scene). The sizes are part of the pytree's structure, so a step compiles once per value."""
 
     example: Example
     graph: Any
+    sizes: Any = struct.field(pytree_node=False, default=None)
 
 
 def cache_root() -> Path:
@@ -250,17 +253,20 @@ class GraphCache:
 
 
 class _BatchWithGraph:
-    """Grain batch_fn: stacks records and the model graphs of their scenes."""
+    """Grain batch_fn: stacks records and the model graphs of their scenes, and sizes the batch
+    with `sizes_fn(scenes, graphs)` if given."""
 
-    def __init__(self, graph_fn: Callable):
+    def __init__(self, graph_fn: Callable, sizes_fn: Callable | None = None):
         self.graph_fn = graph_fn
+        self.sizes_fn = sizes_fn
 
     def __call__(self, records) -> ModelBatch:
         batch = shards.stack_records(records)
         graph = None
         if self.graph_fn is not no_graph:
             graph = stack_graphs([self.graph_fn(r.example.scene) for r in records])
-        return ModelBatch(batch.example, graph)
+        sizes = None if self.sizes_fn is None else self.sizes_fn(batch.example.scene, graph)
+        return ModelBatch(batch.example, graph, sizes)
 
 
 def epoch_seed(seed: int, epoch: int) -> int:
@@ -278,8 +284,10 @@ def epoch_batches(
     pad_remainder: bool = False,
     graph_fn: Callable = no_graph,
     num_threads: int = 2,
+    sizes_fn: Callable | None = None,
 ):
-    """The `ModelBatch`es of one epoch, from batch `start_batch` on.
+    """The `ModelBatch`es of one epoch, from batch `start_batch` on (sized by `sizes_fn`, a
+    task's `batch_sizes`, if given).
 
     Training (`shuffle`, no padding): a permutation drawn from (seed, epoch), whole batches only.
     Evaluation (`pad_remainder`): every record once, the last batch filled with copies whose
@@ -288,7 +296,7 @@ def epoch_batches(
     return shards.batches(
         reader, batch_size, shuffle=shuffle, seed=epoch_seed(seed, epoch),
         pad_remainder=pad_remainder, num_threads=num_threads,
-        batch_fn=_BatchWithGraph(graph_fn), start_batch=start_batch,
+        batch_fn=_BatchWithGraph(graph_fn, sizes_fn), start_batch=start_batch,
     )  # fmt: skip
 
 

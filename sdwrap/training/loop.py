@@ -54,6 +54,9 @@ class Task:
     graph_fn(scene) -> host-side graph of one scene (`sdwrap.models.base.Model.graph_fn`);
     pool_loss(batched diagnostics) -> batch loss, in place of the mean of per-example losses
       (`sdwrap.models.base.Model.pool_loss`);
+    batch_sizes(scenes, graphs) -> static sizes of a batch (host side), batch_loss(params,
+      examples, graphs, rngs, sizes) -> what `jax.vmap(loss)` gives, faster (a model's
+      `Model.batch_sizes` / `batch_loss`); None: the step vmaps `loss`.
     fit(params, example, graph) -> `sdwrap.calibration.fit_data` of one example, for tasks
       whose probabilities are calibrated: the loop then fits a temperature on training scenes
       after every epoch (`calibration.json`) and calls `evaluate(..., temperature)` with it.
@@ -69,6 +72,8 @@ class Task:
     pool_loss: Callable | None = None
     fit: Callable | None = None
     model_config: dict[str, Any] | None = None
+    batch_sizes: Callable | None = None
+    batch_loss: Callable | None = None
 
 
 def config_record(config: Any) -> dict[str, Any] | None:
@@ -193,9 +198,12 @@ def make_train_step(task: Task, tx: optax.GradientTransformation):
 
     def batch_loss(params, batch: ModelBatch, key):
         keys = jax.random.split(key, batch.example.mask.shape[0])
-        losses, aux = jax.vmap(task.loss, in_axes=(None, 0, 0, 0))(
-            params, batch.example, batch.graph, keys
-        )
+        if task.batch_loss is not None and batch.sizes is not None:
+            losses, aux = task.batch_loss(params, batch.example, batch.graph, keys, batch.sizes)
+        else:
+            losses, aux = jax.vmap(task.loss, in_axes=(None, 0, 0, 0))(
+                params, batch.example, batch.graph, keys
+            )
         weight = batch.example.mask.astype(jnp.float32)
         count = jnp.maximum(jnp.sum(weight), 1.0)
         mean = lambda x: jnp.sum(jnp.where(weight > 0, x, 0.0)) / count  # noqa: E731
@@ -449,6 +457,7 @@ def _train(task, train_reader, val_reader, config, workdir: Path, resume, extra_
             epoch=epoch,
             start_batch=start,
             graph_fn=task.graph_fn,
+            sizes_fn=task.batch_sizes if task.batch_loss is not None else None,
         )
         for batch in stream:
             batch = distributed.global_batch(batch, sharded)

@@ -147,6 +147,12 @@ def predictor_task(
         scene = training_frame(example)
         return model.loss(params, model_input(scene, history, history_rng), graph, model_rng)
 
+    def batch_loss(params, examples: Example, graphs, rngs, sizes):
+        split = jax.vmap(jax.random.split)(rngs)  # as `loss` splits each example's key
+        history_rngs, model_rngs = split[:, 0], split[:, 1]
+        scenes = jax.vmap(lambda s, r: model_input(s, history, r))(examples.scene, history_rngs)
+        return model.batch_loss(params, scenes, graphs, model_rngs, sizes)
+
     def fit(params, example: Example, graph):
         scene = training_frame(example)
         pred = model.apply(params, model_input(scene, history), graph)
@@ -169,4 +175,7 @@ def predictor_task(
         name or model.name, init, loss, evaluate, model.graph_fn, model.pool_loss,
         fit=fit if model.calibrate_probabilities else None,
         model_config=config_record(model.config),
+        # In the frame of C* each scene moves first (`training_frame`): the per-scene loss.
+        batch_sizes=model.batch_sizes if frame == "cartesian" else None,
+        batch_loss=batch_loss if frame == "cartesian" and model.batch_loss else None,
     )  # fmt: skip
