@@ -129,8 +129,9 @@ def test_train_steps_with_and_without_the_flat_batch_agree(tiny_shards):
     (flat_state, flat_stats), (ref_state, ref_stats) = results
     np.testing.assert_allclose(float(flat_stats["loss"]), float(ref_stats["loss"]), rtol=1e-5)
     _close(flat_state["params"], ref_state["params"], atol=1e-5)
-    # Several batches of an epoch get sizes of a few buckets, each a valid step.
+    # Later batches of the run never get smaller lists than earlier ones (`LargestSizes`).
     reader = ShardReader(tiny_shards["val"])
     stream = epoch_batches(reader, 4, graph_fn=task.graph_fn, sizes_fn=task.batch_sizes)
-    sizes = {b.sizes for b in itertools.islice(stream, 6)}
-    assert None not in sizes and len(sizes) >= 1
+    sizes = [dataclasses.astuple(b.sizes) for b in itertools.islice(stream, 6)]
+    for before, after in itertools.pairwise(sizes):
+        assert all(a >= b for a, b in zip(after, before, strict=True))

@@ -873,18 +873,23 @@ def lanegcn_model(
     def _counts(scenes, graphs):
         return lanegcn_flat.counts(features(scenes, graphs)[0], graphs, cfg)
 
+    largest = lanegcn_flat.LargestSizes()
+
     def batch_sizes(scenes, graphs):
         """Host side, per batch: the `FlatSizes` of its flat lists, or None where a scene
-        overflows its own pair budget (the batch then runs scene by scene)."""
+        overflows its own pair budget (the batch then runs scene by scene). Never smaller than
+        any before it for a batch of the same shape (`LargestSizes`)."""
         totals, fits = jax.device_get(_counts(scenes, graphs))
         if not fits:
             return None
         batch, num_actors = scenes.agent_mask.shape[:2]
         if cfg.max_agents is not None:
             num_actors = min(num_actors, cfg.max_agents)
-        return lanegcn_flat.bucketed_sizes(
-            totals, cfg, batch, limits.num_nodes, num_actors, graphs.extra_mask.shape[-1]
+        num_extra = graphs.extra_mask.shape[-1]
+        sizes = lanegcn_flat.bucketed_sizes(
+            totals, cfg, batch, limits.num_nodes, num_actors, num_extra
         )
+        return largest.grow((batch, num_actors, num_extra), sizes)
 
     def batch_loss(params, scenes, graphs, rngs, sizes=None):
         if sizes is None:

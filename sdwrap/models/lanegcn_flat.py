@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -100,6 +101,28 @@ def bucketed_sizes(totals, cfg, batch: int, num_nodes: int, num_actors: int,
         step = slot / parts
         sizes.append(max(1, min(slot, math.ceil(math.ceil(int(total) / step) * step))))
     return FlatSizes(*sizes)
+
+
+class LargestSizes:
+    """The elementwise largest `FlatSizes` handed out so far, per batch shape: a step compiles
+    only when a batch needs more than every batch before it, a few times early in a run, where
+    per-batch buckets recompiled for each new combination (13 over the first 150 batches of the
+    small config, 15-20 s each). Later batches pay for the largest lists instead. Thread-safe:
+    Grain's batch threads call it."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._largest: dict = {}
+
+    def grow(self, shape, sizes: FlatSizes) -> FlatSizes:
+        with self._lock:
+            before = self._largest.get(shape)
+            if before is not None:
+                sizes = FlatSizes(
+                    *map(max, dataclasses.astuple(before), dataclasses.astuple(sizes))
+                )
+            self._largest[shape] = sizes
+            return sizes
 
 
 @dataclasses.dataclass(frozen=True)
