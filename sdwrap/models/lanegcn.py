@@ -391,6 +391,13 @@ class Pairs:
     wanted: jax.Array
 
 
+def within_radius(receiver_xy, receiver_mask, sender_xy, sender_mask, radius_m: float):
+    """(R, S) valid pairs within `radius_m` (inclusive) and their squared distances."""
+    diff = receiver_xy[:, None, :] - sender_xy[None, :, :]
+    dist2 = jnp.sum(diff * diff, axis=-1)
+    return receiver_mask[:, None] & sender_mask[None, :] & (dist2 <= radius_m**2), dist2
+
+
 def radius_pairs(
     receiver_xy, receiver_mask, sender_xy, sender_mask, radius_m: float, max_pairs: int
 ) -> Pairs:
@@ -403,9 +410,7 @@ def radius_pairs(
     whatever frame the scene is in.
     """
     num_senders = sender_xy.shape[0]
-    diff = receiver_xy[:, None, :] - sender_xy[None, :, :]
-    dist2 = jnp.sum(diff * diff, axis=-1)  # (R, S)
-    ok = receiver_mask[:, None] & sender_mask[None, :] & (dist2 <= radius_m**2)
+    ok, dist2 = within_radius(receiver_xy, receiver_mask, sender_xy, sender_mask, radius_m)
     wanted = jnp.sum(ok).astype(jnp.int32)
     if max_pairs >= ok.size:
         flat = jnp.arange(ok.size, dtype=jnp.int32)
@@ -765,6 +770,13 @@ def pooled_loss(terms: dict[str, jax.Array], cfg: LaneGCNConfig) -> jax.Array:
     return scene_loss(sums, 0, cfg)[0]
 
 
+def tv_prediction(reg, cls) -> Prediction:
+    """The TVs' modes (..., K, Tf, 2) and scores (..., K) as a `Prediction` (softmax weights)."""
+    return Prediction(
+        trajectories=reg, probabilities=jax.nn.softmax(cls), mode_mask=jnp.ones(cls.shape, bool)
+    )
+
+
 def supervised_actors(cfg: LaneGCNConfig, feats: Features, is_tv, future_xy, future_valid):
     """Which actors the loss trains on (`supervise_*` of the config); `is_tv` marks the TVs,
     future_xy (A, Tf, 2) / future_valid (A, Tf) are the actors' futures. Per actor, so it serves
@@ -839,19 +851,18 @@ def lanegcn_model(
         check_graph(graph, limits)
         scene = model_view(scene, graph, cfg.max_agents)
         reg, cls, _ = bind(params)(featurize(scene), graph, 1)
-        return Prediction(
-            trajectories=reg[0],
-            probabilities=jax.nn.softmax(cls[0]),
-            mode_mask=jnp.ones(cls[0].shape, bool),
-        )
+        return tv_prediction(reg[0], cls[0])
 
-    def loss(params, scene, graph, rng):
-        del rng
+    def check_future(scene):
         if scene.future_xy.shape[-2] != cfg.num_future:
             raise ValueError(
                 f"scene has {scene.future_xy.shape[-2]} future steps, "
                 f"LaneGCNConfig.num_future={cfg.num_future}"
             )
+
+    def loss(params, scene, graph, rng):
+        del rng
+        check_future(scene)
         check_graph(graph, limits)
         scene = model_view(scene, graph, cfg.max_agents)
         feats = featurize(scene)
@@ -894,11 +905,7 @@ def lanegcn_model(
     def batch_loss(params, scenes, graphs, rngs, sizes=None):
         if sizes is None:
             return jax.vmap(loss, in_axes=(None, 0, 0, 0))(params, scenes, graphs, rngs)
-        if scenes.future_xy.shape[-2] != cfg.num_future:
-            raise ValueError(
-                f"scene has {scenes.future_xy.shape[-2]} future steps, "
-                f"LaneGCNConfig.num_future={cfg.num_future}"
-            )
+        check_future(scenes)
         feats, views = features(scenes, graphs)
         batch, num_actors = feats.actor_mask.shape
         flat = lanegcn_flat.flatten(feats, graphs, sizes, cfg)
@@ -922,11 +929,7 @@ def lanegcn_model(
         flat = lanegcn_flat.flatten(feats, graphs, sizes, cfg)
         reg, cls = bind(params).forward(flat.feats, flat.graph, flat.a2m, flat.a2a)
         tv = flat.actors.index[jnp.arange(batch) * num_actors]
-        return Prediction(
-            trajectories=reg[tv],
-            probabilities=jax.nn.softmax(cls[tv]),
-            mode_mask=jnp.ones(cls[tv].shape, bool),
-        )
+        return tv_prediction(reg[tv], cls[tv])
 
     return Model(
         name="lanegcn",

@@ -28,7 +28,7 @@ import threading
 import jax
 import jax.numpy as jnp
 
-from sdwrap.models.lanegcn import Features, Pairs, map_radius_m
+from sdwrap.models.lanegcn import Features, Pairs, map_radius_m, within_radius
 from sdwrap.models.lanegcn_graph import LaneGraph
 
 
@@ -60,8 +60,9 @@ def pair_slots(cfg, num_nodes: int, num_actors: int) -> tuple[int, int]:
 
 
 def _within(a_xy, a_mask, b_xy, b_mask, radius_m: float) -> jax.Array:
-    diff = a_xy[:, :, None, :] - b_xy[:, None, :, :]
-    return a_mask[:, :, None] & b_mask[:, None, :] & (jnp.sum(diff * diff, -1) <= radius_m**2)
+    """`within_radius` of every scene of a batch: (B, R, S)."""
+    within = jax.vmap(lambda *args: within_radius(*args, radius_m)[0])
+    return within(a_xy, a_mask, b_xy, b_mask)
 
 
 def _near(feats: Features, cfg) -> tuple[jax.Array, jax.Array]:
