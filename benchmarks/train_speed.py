@@ -16,7 +16,8 @@ main job, also moves each scene into the frame of C* inside its step):
   loop      with `--loop_steps` (small configs, their training batch size): steps/s of
             `training.train` itself on the same split (data order, host-side graphs, logging,
             checkpoints; no validation), from its metrics.csv: over the first epoch from step 20
-            (every scene's host-side graph built) and over the later epochs (graphs cached), and
+            (every scene's host-side graph built) and over the later epochs (graphs cached),
+            between logged steps of one epoch (not the checkpoint and calibration at its end), and
             each as a share of the bare train step's rate: below 100% is time the loop spends
             outside the step (input pipeline, host work, stalls).
 The scene sizes are printed: valid agents and agent slots, valid lane nodes (LaneGCN: graph
@@ -191,18 +192,28 @@ def loop_rate(name: str, steps: int) -> dict:
     b = config.batch_size
     per_epoch = len(reader) // b
 
-    def rate(first: int, last: int) -> float:
+    def seconds_at(step: int) -> float:
         # The logged rate is cumulative since the loop began: t(step) = step * B / rate(step).
-        seconds = last * b / rates[last] - first * b / rates[first]
-        return (last - first) / seconds
+        return step * b / rates[step]
+
+    def rate(first: int, last: int) -> float:
+        # Only the stretches between two logged steps of one epoch: the checkpoint and the
+        # calibration at an epoch's end are not the input pipeline's.
+        logged = sorted(s for s in rates if first <= s <= last)
+        pairs = [
+            (s, t)
+            for s, t in zip(logged, logged[1:])
+            if (s - 1) // per_epoch == (t - 1) // per_epoch
+        ]
+        steps = sum(t - s for s, t in pairs)
+        return steps / sum(seconds_at(t) - seconds_at(s) for s, t in pairs)
 
     last = max(rates)
     out = {"model": name, "batch": b, "steps_per_epoch": per_epoch}
     # The first epoch builds every scene's host-side graph; later ones read GraphCache.
-    out["loop_steps_per_s"] = rate(20, min(last, per_epoch // 10 * 10))
-    later = [s for s in rates if s >= per_epoch + 10]
-    if len(later) >= 2:
-        out["later_epochs_steps_per_s"] = rate(min(later), max(later))
+    out["loop_steps_per_s"] = rate(20, min(last, per_epoch))
+    if last >= per_epoch + 20:
+        out["later_epochs_steps_per_s"] = rate(per_epoch + 1, last)
     return out
 
 

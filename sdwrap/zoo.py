@@ -87,8 +87,10 @@ REPRODUCE_TRAIN_CONFIGS = {
     # pages (`sdwrap.huge_pages`) its loop is faster, and 13 epochs (drop after 10) took 46.4
     # min against 10 (drop after 8) in 60 (2026-12-24, 500 val scenes): minADE 0.696 -> 0.662
     # m (0.49x CA's), ORP 3.0 -> 2.6%, MR1 60.8 -> 59.4%, least-winning mode 2.6 -> 4.0%, top-1
-    # rank 1.48 -> 1.57. LaneGCN-DO and -NH take this schedule too (their README rows: 10).
-    "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=13, lr_boundaries=(10,)),
+    # rank 1.48 -> 1.57. With its step run as one flat graph (`sdwrap.models.lanegcn_flat`,
+    # sized by `SizeLevels`) the loop is faster again, and it gets 18 epochs (drop after 14).
+    # LaneGCN-DO and -NH take this schedule too (their README rows: 10).
+    "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=18, lr_boundaries=(14,)),
     # LaneGCN-SD's loop is slower than LaneGCN's (1.5 against 1.8-1.9 steps/s): 10 epochs took
     # 75.8 min (2026-12-22), so it gets the 8 that fit the hour.
     "lanegcn_sd": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=8, lr_boundaries=(6,)),

@@ -5,7 +5,9 @@ scene."""
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import functools
 import itertools
 
 import jax
@@ -129,9 +131,38 @@ def test_train_steps_with_and_without_the_flat_batch_agree(tiny_shards):
     (flat_state, flat_stats), (ref_state, ref_stats) = results
     np.testing.assert_allclose(float(flat_stats["loss"]), float(ref_stats["loss"]), rtol=1e-5)
     _close(flat_state["params"], ref_state["params"], atol=1e-5)
-    # Later batches of the run never get smaller lists than earlier ones (`LargestSizes`).
-    reader = ShardReader(tiny_shards["val"])
-    stream = epoch_batches(reader, 4, graph_fn=task.graph_fn, sizes_fn=task.batch_sizes)
-    sizes = [dataclasses.astuple(b.sizes) for b in itertools.islice(stream, 6)]
-    for before, after in itertools.pairwise(sizes):
+
+
+def test_a_run_hands_out_two_levels_that_always_hold_the_batch():
+    """`SizeLevels`: the largest buckets so far during the warm-up, then the typical level for
+    batches that fit it and the (still growing) largest for the rest; never less than a batch
+    holds."""
+    cfg = lg.get_config("paper")
+    shape = (4, 2560, 64, 5120)
+    bucketed = functools.partial(lanegcn_flat.bucketed_sizes, cfg=cfg, batch=4, num_nodes=2560,
+                                 num_actors=64, num_extra=5120)  # fmt: skip
+    fine = functools.partial(bucketed, buckets=lanegcn_flat.FINE_BUCKETS)
+    levels = lanegcn_flat.SizeLevels(warmup=20, quantile=90.0)
+    rng = np.random.default_rng(0)
+    # Nodes, actors, extra edges and pairs of batches of 4 scenes, with rare large ones.
+    typical_batch = np.array([4000, 60, 5000, 900, 700])
+    handed, own = [], []
+    for i in range(200):
+        totals = (typical_batch * rng.uniform(0.7, 1.0, 5)).astype(int)
+        if i % 25 == 24:
+            totals = totals * 2
+        own.append(bucketed(totals))
+        sizes = levels.choose(shape, totals, own[-1], fine)
+        assert all(s >= t for s, t in zip(dataclasses.astuple(sizes), totals, strict=True))
+        handed.append(sizes)
+    warm, later = handed[:20], handed[20:]
+    for before, after in itertools.pairwise(map(dataclasses.astuple, warm)):
         assert all(a >= b for a, b in zip(after, before, strict=True))
+    typical = collections.Counter(later).most_common(1)[0][0]
+    assert sum(s == typical for s in later) >= 0.8 * len(later)
+    # Typical, and the largest as the big batches grow it: fewer than the batches' own buckets.
+    assert len(set(later)) <= 4 < len(set(own))
+    # The typical level is finer than the coarse buckets: less than the largest in every list.
+    largest = max(later, key=lambda s: s.nodes)
+    pairs = zip(dataclasses.astuple(typical), dataclasses.astuple(largest), strict=True)
+    assert all(t < g for t, g in pairs)

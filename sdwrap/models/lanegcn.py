@@ -33,6 +33,7 @@ keeps them pure functions that `jax.jit`, `jax.vmap` and `jax.grad` take as they
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -884,12 +885,12 @@ def lanegcn_model(
     def _counts(scenes, graphs):
         return lanegcn_flat.counts(features(scenes, graphs)[0], graphs, cfg)
 
-    largest = lanegcn_flat.LargestSizes()
+    levels = lanegcn_flat.SizeLevels()
 
     def batch_sizes(scenes, graphs):
         """Host side, per batch: the `FlatSizes` of its flat lists, or None where a scene
-        overflows its own pair budget (the batch then runs scene by scene). Never smaller than
-        any before it for a batch of the same shape (`LargestSizes`)."""
+        overflows its own pair budget (the batch then runs scene by scene). Always enough for
+        the batch, and few distinct ones in a run (`SizeLevels`)."""
         totals, fits = jax.device_get(_counts(scenes, graphs))
         if not fits:
             return None
@@ -897,10 +898,12 @@ def lanegcn_model(
         if cfg.max_agents is not None:
             num_actors = min(num_actors, cfg.max_agents)
         num_extra = graphs.extra_mask.shape[-1]
-        sizes = lanegcn_flat.bucketed_sizes(
-            totals, cfg, batch, limits.num_nodes, num_actors, num_extra
-        )
-        return largest.grow((batch, num_actors, num_extra), sizes)
+        shape = (batch, limits.num_nodes, num_actors, num_extra)
+        bucketed = functools.partial(lanegcn_flat.bucketed_sizes, cfg=cfg, batch=batch,
+                                     num_nodes=limits.num_nodes, num_actors=num_actors,
+                                     num_extra=num_extra)  # fmt: skip
+        fine = functools.partial(bucketed, buckets=lanegcn_flat.FINE_BUCKETS)
+        return levels.choose(shape, totals, bucketed(totals), fine)
 
     def batch_loss(params, scenes, graphs, rngs, sizes=None):
         if sizes is None:

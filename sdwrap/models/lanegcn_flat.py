@@ -27,6 +27,7 @@ import threading
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sdwrap.models.lanegcn import Features, Pairs, map_radius_m, within_radius
 from sdwrap.models.lanegcn_graph import LaneGraph
@@ -49,6 +50,8 @@ class FlatSizes:
 # SUMO train scenes this gives 11 (paper config) and 13 (small) distinct sizes, and node lists
 # 6% (paper) and 4% (small) longer than the nodes they hold, on average.
 BUCKETS = FlatSizes(nodes=16, actors=4, extra=4, map_pairs=8, actor_pairs=8)
+# A run's typical sizes (`SizeLevels`) compile once, so they are rounded 8 times finer.
+FINE_BUCKETS = FlatSizes(*(8 * parts for parts in dataclasses.astuple(BUCKETS)))
 
 
 def pair_slots(cfg, num_nodes: int, num_actors: int) -> tuple[int, int]:
@@ -91,39 +94,63 @@ def counts(feats: Features, graph: LaneGraph, cfg) -> tuple[jax.Array, jax.Array
 
 
 def bucketed_sizes(totals, cfg, batch: int, num_nodes: int, num_actors: int,
-                   num_extra: int) -> FlatSizes:  # fmt: skip
-    """Host side: each of `counts`' totals rounded up to its bucket (`BUCKETS`), at least 1 and
+                   num_extra: int, buckets: FlatSizes = BUCKETS) -> FlatSizes:  # fmt: skip
+    """Host side: each of `counts`' totals rounded up to its bucket (`buckets`), at least 1 and
     at most the batch's padded slots."""
     map_pairs, actor_pairs = pair_slots(cfg, num_nodes, num_actors)
     slots = (num_nodes, num_actors, num_extra, map_pairs, actor_pairs)
     sizes = []
-    for total, slot, parts in zip(totals, slots, dataclasses.astuple(BUCKETS), strict=True):
+    for total, slot, parts in zip(totals, slots, dataclasses.astuple(buckets), strict=True):
         slot *= batch
         step = slot / parts
         sizes.append(max(1, min(slot, math.ceil(math.ceil(int(total) / step) * step))))
     return FlatSizes(*sizes)
 
 
-class LargestSizes:
-    """The elementwise largest `FlatSizes` handed out so far, per batch shape: a step compiles
-    only when a batch needs more than every batch before it, a few times early in a run, where
-    per-batch buckets recompiled for each new combination (13 over the first 150 batches of the
-    small config, 15-20 s each). Later batches pay for the largest lists instead. Thread-safe:
-    Grain's batch threads call it."""
+class SizeLevels:
+    """The sizes a run hands its batches, per batch shape: two levels, so that a train step
+    compiles a few times in a run and most batches still get lists near their own size.
 
-    def __init__(self):
+    For the first `warmup` batches, the elementwise largest `bucketed_sizes` so far (a step
+    compiles when a batch needs more than every one before it). Then `typical`: the
+    `quantile`-th percentile of those batches' totals, rounded up to `FINE_BUCKETS`, for every
+    batch that fits it, and the largest coarse buckets so far (still growing) for the rest.
+
+    Why not the largest alone (until 2026-12-24): over an epoch of the SUMO train split (625
+    batches of 32, small config) the largest grew to 1.12x the mean nodes, 1.64x the actors,
+    2.39x the extra edges and 1.9x the pairs, and a train step at those sizes ran 2.6-2.8
+    steps/s against 4.1-4.2 at each batch's own buckets. Replayed on that epoch's totals, the
+    two levels give 1.04x, 1.37x, 1.49x, 1.30x and 1.38x with 6 distinct sizes, against the 21
+    of per-batch buckets (15-20 s of compilation each). Thread-safe: Grain's batch threads
+    call it.
+    """
+
+    def __init__(self, warmup: int = 32, quantile: float = 95.0):
+        self.warmup, self.quantile = warmup, quantile
         self._lock = threading.Lock()
-        self._largest: dict = {}
+        self._levels: dict = {}
 
-    def grow(self, shape, sizes: FlatSizes) -> FlatSizes:
+    def choose(self, shape, totals, coarse: FlatSizes, round_fine) -> FlatSizes:
+        """The sizes of a batch of `shape` holding `totals` (`counts`' order), whose own coarse
+        buckets are `coarse`; `round_fine(totals)` rounds totals up to `FINE_BUCKETS`."""
+        totals = tuple(int(t) for t in totals)
         with self._lock:
-            before = self._largest.get(shape)
-            if before is not None:
-                sizes = FlatSizes(
-                    *map(max, dataclasses.astuple(before), dataclasses.astuple(sizes))
-                )
-            self._largest[shape] = sizes
-            return sizes
+            level = self._levels.setdefault(shape, {"largest": coarse, "seen": [], "typical": None})
+            level["largest"] = _elementwise(max, level["largest"], coarse)
+            typical = level["typical"]
+            if typical is None:
+                level["seen"].append(totals)
+                if len(level["seen"]) >= self.warmup:
+                    quantile = np.percentile(level["seen"], self.quantile, axis=0)
+                    level["typical"] = _elementwise(min, round_fine(quantile), level["largest"])
+                return level["largest"]
+            if all(t <= s for t, s in zip(totals, dataclasses.astuple(typical), strict=True)):
+                return typical
+            return level["largest"]
+
+
+def _elementwise(fn, a: FlatSizes, b: FlatSizes) -> FlatSizes:
+    return FlatSizes(*map(fn, dataclasses.astuple(a), dataclasses.astuple(b)))
 
 
 @dataclasses.dataclass(frozen=True)
