@@ -202,7 +202,7 @@ def loop_rate(name: str, steps: int) -> dict:
         logged = sorted(s for s in rates if first <= s <= last)
         pairs = [
             (s, t)
-            for s, t in zip(logged, logged[1:])
+            for s, t in itertools.pairwise(logged)
             if (s - 1) // per_epoch == (t - 1) // per_epoch
         ]
         steps = sum(t - s for s, t in pairs)

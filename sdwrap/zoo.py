@@ -88,8 +88,10 @@ REPRODUCE_TRAIN_CONFIGS = {
     # min against 10 (drop after 8) in 60 (2026-12-24, 500 val scenes): minADE 0.696 -> 0.662
     # m (0.49x CA's), ORP 3.0 -> 2.6%, MR1 60.8 -> 59.4%, least-winning mode 2.6 -> 4.0%, top-1
     # rank 1.48 -> 1.57. With its step run as one flat graph (`sdwrap.models.lanegcn_flat`,
-    # sized by `SizeLevels`) the loop is faster again, and it gets 18 epochs (drop after 14).
-    # LaneGCN-DO and -NH take this schedule too (their README rows: 10).
+    # sized by `SizeLevels`) the loop ran 3.6-4.8 steps/s inside its epochs against 2.9-3.4,
+    # and 18 epochs (drop after 14) took 53.7 min (2026-12-24, 500 val scenes): minADE 0.662
+    # -> 0.601 m (0.45x CA's), ORP 2.6 -> 2.6%, MR1 59.4 -> 56.6%. LaneGCN-DO and -NH take
+    # this schedule too (their README rows: 10).
     "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=18, lr_boundaries=(14,)),
     # LaneGCN-SD's loop is slower than LaneGCN's (1.5 against 1.8-1.9 steps/s): 10 epochs took
     # 75.8 min (2026-12-22), so it gets the 8 that fit the hour.
@@ -107,9 +109,10 @@ REPRODUCE_TRAIN_CONFIGS = {
     # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
     "mpp_sd": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=20, lr_boundaries=(15,)),
 }
-# Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 13
-# epochs in 46.4 min with huge pages, the end-of-run report included, nothing else running;
-# the 10 of 2026-12-22 took 66.5 min without them) and LaneGCN-SD (2026-12-22: its 8 epochs
+# Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 18
+# epochs in 53.7 min with the flat batch, the end-of-run report included, a test suite
+# sharing the machine for its first three; 13 scene by scene took 46.4 with huge pages and
+# 10 took 66.5 without them) and LaneGCN-SD (2026-12-22: its 8 epochs
 # in 58.9 min, the first, which builds every scene's graph, in 10.8, the others in about 7
 # each with their validation) and MultiPath++
 # (2026-12-22: its 32 epochs in 49.5 min, with the winner-takes-all loss, and in 53 with the
@@ -120,7 +123,7 @@ REPRODUCE_TRAIN_CONFIGS = {
 # estimated from the small budget's minutes, in proportion to the epochs and scaled by the
 # 60 / 47 that LaneGCN's measurement of 2026-12-22 came out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
-    "lane_scorer": 4, "lanegcn": 47, "lanegcn_sd": 59, "mpp": 53, "mpp_sd": 59,
+    "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 59, "mpp": 53, "mpp_sd": 59,
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(

@@ -31,6 +31,7 @@ from sdwrap.frenet import scene_to_frenet
 from sdwrap.models import lanegcn as lg
 from sdwrap.models.lanegcn_graph import (
     GraphLimits,
+    LaneGraph,
     crop_lanes,
     extra_bucket,
     graph_counts,
@@ -144,6 +145,29 @@ def test_paper_config_has_the_official_3701161_parameters():
     small = lg.lanegcn_model("small", SceneConfig())
     small_params = jax.eval_shape(lambda: small.init(jax.random.key(0), None, None))
     assert parameter_count(small_params) < 200_000
+
+
+def test_lane_conv_sums_every_edge_through_its_relations_weights():
+    """LaneConv against its definition edge by edge (the official `index_add_` of
+    W_r h[v] into u): t = W_ctr h + sum over edges (u, v, r) of W_r h[v], on a random graph
+    whose receivers have several senders per relation (the extra edges)."""
+    rng = np.random.default_rng(0)
+    num_nodes, n, relations, num_extra = 30, 8, ("pre0", "suc0", "left", "right"), 40
+    conv = lg.LaneConv(n, relations, nnx.Rngs(0))
+    h = rng.normal(size=(num_nodes, n)).astype(np.float32)
+    senders = rng.integers(0, num_nodes, (num_nodes, len(relations))).astype(np.int32)
+    mask = rng.random((num_nodes, len(relations))) < 0.7
+    extra = [rng.integers(0, m, num_extra).astype(np.int32) for m in (num_nodes, num_nodes, 4)]
+    extra_mask = rng.random(num_extra) < 0.8
+    lane = np.zeros(1, np.int32)
+    graph = LaneGraph(senders, mask, *extra, extra_mask, lane, lane > 0)
+    t = h @ np.asarray(conv.ctr.kernel[...])
+    edges = [(u, senders[u, r], r) for u in range(num_nodes) for r in range(4) if mask[u, r]]
+    edges += [(u, v, r) for u, v, r, m in zip(*extra, extra_mask, strict=True) if m]
+    for u, v, r in edges:
+        t[u] += h[v] @ np.asarray(getattr(conv, relations[r]).kernel[...])
+    want = jax.nn.relu(conv.ctr2(jax.nn.relu(conv.norm(jnp.asarray(t)))) + h)
+    np.testing.assert_allclose(conv(jnp.asarray(h), graph), want, rtol=1e-5, atol=1e-5)
 
 
 def test_upsampling_is_pytorch_linear_with_align_corners_false():
