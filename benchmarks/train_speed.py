@@ -126,9 +126,10 @@ def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="
     reader = _reader()
     task = zoo.task(name, config)
     family, _, _ = zoo.parse_model_name(name)
+    net = zoo.model(family, config)
     sizes_fn = None
     if path == "batch":
-        sizes_fn = task.batch_sizes if mode == "train" else zoo.model(family, config).batch_sizes
+        sizes_fn = task.batch_sizes if mode == "train" else net.batch_sizes
     batches = _batches(task, reader, size, FLAGS.distinct, sizes_fn)
     batch = batches[0]
     row = {"mode": mode, "model": name, "config": config, "batch": size, **_sizes(batch)}
@@ -148,7 +149,6 @@ def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="
             return stats["loss"]
 
     elif mode == "infer":
-        net = zoo.model(family, config)
         params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[0], batch.example.scene),
                           jax.tree.map(lambda x: x[0], batch.graph))  # fmt: skip
         if net.batch_apply is not None:

@@ -139,9 +139,8 @@ def test_a_run_hands_out_two_levels_that_always_hold_the_batch():
     holds."""
     cfg = lg.get_config("paper")
     shape = (4, 2560, 64, 5120)
-    bucketed = functools.partial(lanegcn_flat.bucketed_sizes, cfg=cfg, batch=4, num_nodes=2560,
+    round_up = functools.partial(lanegcn_flat.bucketed_sizes, cfg=cfg, batch=4, num_nodes=2560,
                                  num_actors=64, num_extra=5120)  # fmt: skip
-    fine = functools.partial(bucketed, buckets=lanegcn_flat.FINE_BUCKETS)
     levels = lanegcn_flat.SizeLevels(warmup=20, quantile=90.0)
     rng = np.random.default_rng(0)
     # Nodes, actors, extra edges and pairs of batches of 4 scenes, with rare large ones.
@@ -151,8 +150,8 @@ def test_a_run_hands_out_two_levels_that_always_hold_the_batch():
         totals = (typical_batch * rng.uniform(0.7, 1.0, 5)).astype(int)
         if i % 25 == 24:
             totals = totals * 2
-        own.append(bucketed(totals))
-        sizes = levels.choose(shape, totals, own[-1], fine)
+        own.append(round_up(totals))
+        sizes = levels.choose(shape, totals, round_up)
         assert all(s >= t for s, t in zip(dataclasses.astuple(sizes), totals, strict=True))
         handed.append(sizes)
     warm, later = handed[:20], handed[20:]

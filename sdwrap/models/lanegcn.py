@@ -898,12 +898,10 @@ def lanegcn_model(
         if cfg.max_agents is not None:
             num_actors = min(num_actors, cfg.max_agents)
         num_extra = graphs.extra_mask.shape[-1]
-        shape = (batch, limits.num_nodes, num_actors, num_extra)
-        bucketed = functools.partial(lanegcn_flat.bucketed_sizes, cfg=cfg, batch=batch,
+        round_up = functools.partial(lanegcn_flat.bucketed_sizes, cfg=cfg, batch=batch,
                                      num_nodes=limits.num_nodes, num_actors=num_actors,
                                      num_extra=num_extra)  # fmt: skip
-        fine = functools.partial(bucketed, buckets=lanegcn_flat.FINE_BUCKETS)
-        return levels.choose(shape, totals, bucketed(totals), fine)
+        return levels.choose((batch, num_actors, num_extra), totals, round_up)
 
     def batch_loss(params, scenes, graphs, rngs, sizes=None):
         if sizes is None:

@@ -130,23 +130,33 @@ class SizeLevels:
         self._lock = threading.Lock()
         self._levels: dict = {}
 
-    def choose(self, shape, totals, coarse: FlatSizes, round_fine) -> FlatSizes:
-        """The sizes of a batch of `shape` holding `totals` (`counts`' order), whose own coarse
-        buckets are `coarse`; `round_fine(totals)` rounds totals up to `FINE_BUCKETS`."""
+    def choose(self, shape, totals, round_up) -> FlatSizes:
+        """The sizes of a batch of `shape` holding `totals` (`counts`' order);
+        `round_up(totals, buckets=...)` is `bucketed_sizes` for this batch shape."""
         totals = tuple(int(t) for t in totals)
+        coarse = round_up(totals, buckets=BUCKETS)
         with self._lock:
-            level = self._levels.setdefault(shape, {"largest": coarse, "seen": [], "typical": None})
-            level["largest"] = _elementwise(max, level["largest"], coarse)
-            typical = level["typical"]
-            if typical is None:
-                level["seen"].append(totals)
-                if len(level["seen"]) >= self.warmup:
-                    quantile = np.percentile(level["seen"], self.quantile, axis=0)
-                    level["typical"] = _elementwise(min, round_fine(quantile), level["largest"])
-                return level["largest"]
-            if all(t <= s for t, s in zip(totals, dataclasses.astuple(typical), strict=True)):
-                return typical
-            return level["largest"]
+            level = self._levels.setdefault(shape, _Levels(largest=coarse))
+            level.largest = _elementwise(max, level.largest, coarse)
+            if level.typical is None:
+                level.seen.append(totals)
+                if len(level.seen) >= self.warmup:
+                    quantile = np.percentile(level.seen, self.quantile, axis=0)
+                    level.typical = _elementwise(
+                        min, round_up(quantile, buckets=FINE_BUCKETS), level.largest
+                    )
+                return level.largest
+            fits = zip(totals, dataclasses.astuple(level.typical), strict=True)
+            return level.typical if all(t <= s for t, s in fits) else level.largest
+
+
+@dataclasses.dataclass
+class _Levels:
+    """`SizeLevels`' state for one batch shape: the warm-up's totals until `typical` is set."""
+
+    largest: FlatSizes
+    typical: FlatSizes | None = None
+    seen: list = dataclasses.field(default_factory=list)
 
 
 def _elementwise(fn, a: FlatSizes, b: FlatSizes) -> FlatSizes:
