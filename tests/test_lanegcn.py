@@ -497,6 +497,43 @@ def test_loss_matches_the_official_definition():
     assert float(terms["cls_count"]) > 0
 
 
+def test_cross_entropy_scores_train_every_actor_towards_its_best_mode():
+    rng = np.random.default_rng(1)
+    gt = rng.normal(size=(4, 30, 2)) * 3
+    reg = gt[:, None] + rng.normal(size=(4, 6, 30, 2)) * 2.0
+    cls = rng.normal(size=(4, 6))
+    has = np.ones((4, 30), bool)
+    has[1, 12:] = False  # the best mode is judged at the last valid step, 11
+    has[2, 1:] = False  # valid only at t = 0: not supervised
+    cfg = dataclasses.replace(TINY, cls_loss="cross_entropy")
+    terms = lg.lanegcn_loss_terms(
+        *(jnp.asarray(x) for x in (reg, cls, gt, has)), jnp.ones(4, bool), cfg
+    )
+    expected = []
+    for a in (0, 1, 3):
+        last = np.nonzero(has[a])[0][-1]
+        best = np.argmin(np.linalg.norm(reg[a, :, last] - gt[a, last], axis=-1))
+        expected.append(np.log(np.exp(cls[a]).sum()) - cls[a, best])
+    assert float(terms["cls_count"]) == 3
+    assert float(terms["cls_sum"]) == pytest.approx(sum(expected), rel=1e-5)
+    # Unlike the hinge, it is never satisfied: the best mode's score always gets a gradient,
+    # even where the best mode ends far off (the hinge skips errors above cls_threshold_m).
+    grad = jax.grad(
+        lambda c: lg.lanegcn_loss_terms(
+            *(jnp.asarray(x) for x in (reg,)),
+            c,
+            jnp.asarray(gt),
+            jnp.asarray(has),
+            jnp.ones(4, bool),
+            cfg,
+        )["cls_sum"]
+    )(jnp.asarray(cls))
+    assert np.all(np.abs(np.asarray(grad)[[0, 1, 3]]).sum(-1) > 0)
+    assert np.all(np.asarray(grad)[2] == 0)
+    with pytest.raises(ValueError, match="cls_loss"):
+        dataclasses.replace(TINY, cls_loss="focal")
+
+
 def test_supervising_codirectional_actors_drops_exactly_the_oncoming_ones(model, scenes):
     """`supervise_heading_max_rad=pi/2`: an actor heading against the TV is left out of the
     loss exactly as if its future were unknown; the TV stays supervised whatever its heading,

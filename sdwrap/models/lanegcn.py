@@ -56,6 +56,9 @@ NORM_EPS = 1e-5  # PyTorch's GroupNorm default (flax's is 1e-6)
 NODE_META = 4  # turn (2), control, intersection: not in a Scene, fed as zeros
 
 
+CLS_LOSSES = ("max_margin", "cross_entropy")
+
+
 @dataclasses.dataclass(frozen=True)
 class LaneGCNConfig:
     """LaneGCN's settings (defaults: the official `config` dict, i.e. the `paper` config).
@@ -73,6 +76,12 @@ class LaneGCNConfig:
       >= max_agents keeps all pairs (SUMO scenes often have every actor within 100 m of all).
     cross_dist_m, extra_edges_per_node: host-side graph settings (`lanegcn_graph`).
     cls_coef, reg_coef, margin, cls_threshold_m, cls_ignore_m: the loss (`lanegcn_loss_terms`).
+    cls_loss: how the scores are trained. "max_margin" (official): where the best mode's error
+      is below `cls_threshold_m`, a hinge pushes every mode more than `cls_ignore_m` worse
+      `margin` below it, and a satisfied hinge gives no gradient. "cross_entropy": the
+      cross-entropy of the softmax of the scores towards the best mode, for every supervised
+      actor (the classification term of winner-takes-all losses, as MultiPath++'s here): the
+      scores go on learning which mode is best once they order it first.
     supervise_all_actors: the official loss trains on every actor with a known future; False
       supervises the TV (agent 0) only.
     supervise_heading_max_rad: supervise only the actors whose current heading is within this
@@ -116,6 +125,7 @@ class LaneGCNConfig:
     margin: float = 0.2
     cls_threshold_m: float = 2.0
     cls_ignore_m: float = 0.2
+    cls_loss: str = "max_margin"
     supervise_all_actors: bool = True
     supervise_heading_max_rad: float | None = None
     supervise_sideways_max_m: float | None = None
@@ -128,6 +138,10 @@ class LaneGCNConfig:
         if self.output_frame not in ("scene", "actor"):
             raise ValueError(
                 f"LaneGCNConfig.output_frame={self.output_frame!r}; expected 'scene' or 'actor'"
+            )
+        if self.cls_loss not in CLS_LOSSES:
+            raise ValueError(
+                f"LaneGCNConfig.cls_loss={self.cls_loss!r}; expected one of {CLS_LOSSES}"
             )
 
 
@@ -718,10 +732,11 @@ def lanegcn_loss_terms(
     valid future step after the first is supervised (the official code trains on all actors):
     the mode k* with the smallest error at the actor's last valid step gets the smooth-L1
     regression; where that error is below `cls_threshold_m`, each mode more than `cls_ignore_m`
-    worse is pushed `margin` below k*'s score by a hinge. Returns cls_sum, cls_count (active
-    hinges), reg_sum, reg_count (valid actor steps); with `segments` (A,) int, the scene of each
-    actor of a batch flattened into one list (`lanegcn_flat`), each as (num_segments,) per-scene
-    sums.
+    worse is pushed `margin` below k*'s score by a hinge (`cls_loss="cross_entropy"`: the
+    cross-entropy towards k* of every supervised actor instead). Returns cls_sum, cls_count
+    (active hinges, or supervised actors), reg_sum, reg_count (valid actor steps); with
+    `segments` (A,) int, the scene of each actor of a batch flattened into one list
+    (`lanegcn_flat`), each as (num_segments,) per-scene sums.
     """
 
     def total(per_actor):
@@ -740,21 +755,28 @@ def lanegcn_loss_terms(
     best = jnp.argmin(dist, axis=-1)
     best_dist = jnp.min(dist, axis=-1)
 
-    margin = jnp.take_along_axis(cls, best[:, None], axis=1) - cls
-    considered = (
-        actor_ok[:, None]
-        & (best_dist < cfg.cls_threshold_m)[:, None]
-        & (dist - best_dist[:, None] > cfg.cls_ignore_m)
-    )
-    active = considered & (margin < cfg.margin)
-    cls_sum = total(jnp.sum(jnp.where(active, cfg.margin - margin, 0.0), axis=-1))
+    if cfg.cls_loss == "cross_entropy":
+        log_p = jax.nn.log_softmax(cls, axis=-1)
+        nll = -jnp.take_along_axis(log_p, best[:, None], axis=1)[:, 0]
+        cls_sum = total(jnp.where(actor_ok, nll, 0.0))
+        cls_count = total(actor_ok.astype(reg.dtype))
+    else:
+        margin = jnp.take_along_axis(cls, best[:, None], axis=1) - cls
+        considered = (
+            actor_ok[:, None]
+            & (best_dist < cfg.cls_threshold_m)[:, None]
+            & (dist - best_dist[:, None] > cfg.cls_ignore_m)
+        )
+        active = considered & (margin < cfg.margin)
+        cls_sum = total(jnp.sum(jnp.where(active, cfg.margin - margin, 0.0), axis=-1))
+        cls_count = total(jnp.sum(active, axis=-1).astype(reg.dtype))
 
     best_reg = jnp.take_along_axis(reg, best[:, None, None, None], axis=1)[:, 0]  # (A, Tf, 2)
     steps = has & actor_ok[:, None]
     reg_error = jnp.where(steps[..., None], _smooth_l1(best_reg - gt), 0.0)
     return {
         "cls_sum": cls_sum,
-        "cls_count": total(jnp.sum(active, axis=-1).astype(reg.dtype)),
+        "cls_count": cls_count,
         "reg_sum": total(jnp.sum(reg_error, axis=(-2, -1))),
         "reg_count": total(jnp.sum(steps, axis=-1).astype(reg.dtype)),
     }
