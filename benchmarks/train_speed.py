@@ -121,6 +121,15 @@ def _timed(fn, steps: int, warmup: int = WARMUP) -> tuple[float, list[float]]:
     return first, times
 
 
+def _inference_sizes(net):
+    """The flat sizes of an inference batch, from its scenes as they are."""
+
+    def sizes(examples, graphs):
+        return net.batch_sizes(examples.scene, graphs)
+
+    return sizes
+
+
 def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="batch") -> dict:
     """One measurement in this process (see the module docstring)."""
     reader = _reader()
@@ -129,7 +138,7 @@ def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="
     net = zoo.model(family, config)
     sizes_fn = None
     if path == "batch":
-        sizes_fn = task.batch_sizes if mode == "train" else net.batch_sizes
+        sizes_fn = task.batch_sizes if mode == "train" else _inference_sizes(net)
     batches = _batches(task, reader, size, FLAGS.distinct, sizes_fn)
     batch = batches[0]
     row = {"mode": mode, "model": name, "config": config, "batch": size, **_sizes(batch)}

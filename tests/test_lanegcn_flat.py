@@ -14,10 +14,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from sdwrap.data.shards import ShardReader
 from sdwrap.models import lanegcn as lg
 from sdwrap.models import lanegcn_flat
+from sdwrap.models.base import Model
 from sdwrap.training import loop
 from sdwrap.training.data import epoch_batches
 from sdwrap.training.tasks import predictor_task
@@ -27,10 +29,17 @@ TINY = lg.get_config("tiny")
 CROPPED = dataclasses.replace(TINY, max_lanes=24, max_agents=6, extra_edges_per_node=3.0)
 
 
-def _batch(shards, model, size=4):
+def _batch(shards, model_or_task, size=4):
+    """The first val batch, sized by a task's `batch_sizes` or for a model's own scenes."""
+    sizes_fn = model_or_task.batch_sizes
+    if isinstance(model_or_task, Model):
+
+        def sizes_fn(examples, graphs):
+            return model_or_task.batch_sizes(examples.scene, graphs)
+
     reader = ShardReader(shards["val"])
     stream = epoch_batches(
-        reader, size, seed=0, epoch=0, graph_fn=model.graph_fn, sizes_fn=model.batch_sizes
+        reader, size, seed=0, epoch=0, graph_fn=model_or_task.graph_fn, sizes_fn=sizes_fn
     )
     return next(iter(stream))
 
@@ -112,13 +121,16 @@ def test_a_scene_over_its_own_pair_budget_runs_scene_by_scene(tiny_shards):
     _close(model.batch_loss(params, scenes, graphs, rngs, None), ref, atol=0.0)
 
 
-def test_train_steps_with_and_without_the_flat_batch_agree(tiny_shards):
+@pytest.mark.parametrize("frame", ["cartesian", "sd"])
+def test_train_steps_with_and_without_the_flat_batch_agree(tiny_shards, frame):
     """The loop's step (`make_train_step`) on a batch with sizes and on the same batch without,
     from the same state and key: the history dropout draws the same scenes, the update is the
-    same."""
-    task = predictor_task(lg.lanegcn_model(CROPPED), history="dropout")
+    same. In the frame of C* (LaneGCN-SD) the batch is sized and flattened there."""
+    cfg = lg.sd_config(CROPPED) if frame == "sd" else CROPPED
+    task = predictor_task(lg.lanegcn_model(cfg), frame=frame, history="dropout")
     assert task.batch_loss is not None
     batch = _batch(tiny_shards, task)
+    assert batch.sizes is not None
     scene_by_scene = dataclasses.replace(batch, sizes=None)
     # Plain SGD, so that the update is the gradient: Adam's first step is the gradient's sign,
     # which float rounding flips for gradients near zero.

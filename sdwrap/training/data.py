@@ -254,7 +254,7 @@ class GraphCache:
 
 class _BatchWithGraph:
     """Grain batch_fn: stacks records and the model graphs of their scenes, and sizes the batch
-    with `sizes_fn(scenes, graphs)` if given."""
+    with `sizes_fn(examples, graphs)` if given (a task's `batch_sizes`)."""
 
     def __init__(self, graph_fn: Callable, sizes_fn: Callable | None = None):
         self.graph_fn = graph_fn
@@ -265,7 +265,7 @@ class _BatchWithGraph:
         graph = None
         if self.graph_fn is not no_graph:
             graph = stack_graphs([self.graph_fn(r.example.scene) for r in records])
-        sizes = None if self.sizes_fn is None else self.sizes_fn(batch.example.scene, graph)
+        sizes = None if self.sizes_fn is None else self.sizes_fn(batch.example, graph)
         return ModelBatch(batch.example, graph, sizes)
 
 

@@ -54,9 +54,10 @@ class Task:
     graph_fn(scene) -> host-side graph of one scene (`sdwrap.models.base.Model.graph_fn`);
     pool_loss(batched diagnostics) -> batch loss, in place of the mean of per-example losses
       (`sdwrap.models.base.Model.pool_loss`);
-    batch_sizes(scenes, graphs) -> static sizes of a batch (host side), batch_loss(params,
+    batch_sizes(examples, graphs) -> static sizes of a batch (host side), batch_loss(params,
       examples, graphs, rngs, sizes) -> what `jax.vmap(loss)` gives, faster (a model's
-      `Model.batch_sizes` / `batch_loss`); None: the step vmaps `loss`.
+      `Model.batch_sizes` / `batch_loss` on the scenes in the task's training frame); None: the
+      step vmaps `loss`.
     fit(params, example, graph) -> `sdwrap.calibration.fit_data` of one example, for tasks
       whose probabilities are calibrated: the loop then fits a temperature on training scenes
       after every epoch (`calibration.json`) and calls `evaluate(..., temperature)` with it.

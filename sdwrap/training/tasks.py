@@ -147,10 +147,22 @@ def predictor_task(
         scene = training_frame(example)
         return model.loss(params, model_input(scene, history, history_rng), graph, model_rng)
 
+    # The frame of C* moves every point of a scene, so the batch is sized in the frame it
+    # trains in: the pairs within a radius are other pairs there.
+    scenes_in_training_frame = jax.jit(jax.vmap(training_frame))
+
+    def batch_sizes(examples: Example, graphs):
+        scenes = examples.scene if frame == "cartesian" else scenes_in_training_frame(examples)
+        return model.batch_sizes(scenes, graphs)
+
     def batch_loss(params, examples: Example, graphs, rngs, sizes):
         split = jax.vmap(jax.random.split)(rngs)  # as `loss` splits each example's key
         history_rngs, model_rngs = split[:, 0], split[:, 1]
-        scenes = jax.vmap(lambda s, r: model_input(s, history, r))(examples.scene, history_rngs)
+
+        def one(example, rng):
+            return model_input(training_frame(example), history, rng)
+
+        scenes = jax.vmap(one)(examples, history_rngs)
         return model.batch_loss(params, scenes, graphs, model_rngs, sizes)
 
     def fit(params, example: Example, graph):
@@ -175,7 +187,6 @@ def predictor_task(
         name or model.name, init, loss, evaluate, model.graph_fn, model.pool_loss,
         fit=fit if model.calibrate_probabilities else None,
         model_config=config_record(model.config),
-        # In the frame of C* each scene moves first (`training_frame`): the per-scene loss.
-        batch_sizes=model.batch_sizes if frame == "cartesian" else None,
-        batch_loss=batch_loss if frame == "cartesian" and model.batch_loss else None,
+        batch_sizes=batch_sizes if model.batch_loss else None,
+        batch_loss=batch_loss if model.batch_loss else None,
     )  # fmt: skip
