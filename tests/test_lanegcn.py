@@ -506,9 +506,13 @@ def test_cross_entropy_scores_train_every_actor_towards_its_best_mode():
     has[1, 12:] = False  # the best mode is judged at the last valid step, 11
     has[2, 1:] = False  # valid only at t = 0: not supervised
     cfg = dataclasses.replace(TINY, cls_loss="cross_entropy")
-    terms = lg.lanegcn_loss_terms(
-        *(jnp.asarray(x) for x in (reg, cls, gt, has)), jnp.ones(4, bool), cfg
-    )
+
+    def cls_sum(scores):
+        args = (jnp.asarray(reg), scores, jnp.asarray(gt), jnp.asarray(has), jnp.ones(4, bool))
+        return lg.lanegcn_loss_terms(*args, cfg)["cls_sum"]
+
+    args = (jnp.asarray(reg), jnp.asarray(cls), jnp.asarray(gt), jnp.asarray(has))
+    terms = lg.lanegcn_loss_terms(*args, jnp.ones(4, bool), cfg)
     expected = []
     for a in (0, 1, 3):
         last = np.nonzero(has[a])[0][-1]
@@ -518,16 +522,7 @@ def test_cross_entropy_scores_train_every_actor_towards_its_best_mode():
     assert float(terms["cls_sum"]) == pytest.approx(sum(expected), rel=1e-5)
     # Unlike the hinge, it is never satisfied: the best mode's score always gets a gradient,
     # even where the best mode ends far off (the hinge skips errors above cls_threshold_m).
-    grad = jax.grad(
-        lambda c: lg.lanegcn_loss_terms(
-            *(jnp.asarray(x) for x in (reg,)),
-            c,
-            jnp.asarray(gt),
-            jnp.asarray(has),
-            jnp.ones(4, bool),
-            cfg,
-        )["cls_sum"]
-    )(jnp.asarray(cls))
+    grad = jax.grad(cls_sum)(jnp.asarray(cls))
     assert np.all(np.abs(np.asarray(grad)[[0, 1, 3]]).sum(-1) > 0)
     assert np.all(np.asarray(grad)[2] == 0)
     with pytest.raises(ValueError, match="cls_loss"):
