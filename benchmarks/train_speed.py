@@ -106,19 +106,26 @@ def _sizes(batch) -> dict[str, float]:
     return out
 
 
-def _timed(fn, steps: int, warmup: int = WARMUP) -> tuple[float, list[float]]:
-    """(seconds of the first call, the timed seconds of `steps` calls after `warmup` in all)."""
+def _timed(fn, steps: int, warmup: int = WARMUP) -> tuple[float, list[float], dict]:
+    """(seconds of the first call, the timed seconds of `steps` calls after `warmup` in all,
+    the process's system seconds and minor page faults per timed call)."""
     began = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - began
     for _ in range(warmup - 1):
         jax.block_until_ready(fn())
     times = []
+    before = resource.getrusage(resource.RUSAGE_SELF)
     for _ in range(steps):
         began = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - began)
-    return first, times
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    kernel = {
+        "sys_s_per_call": (after.ru_stime - before.ru_stime) / steps,
+        "faults_per_call": (after.ru_minflt - before.ru_minflt) / steps,
+    }
+    return first, times, kernel
 
 
 def _inference_sizes(net):
@@ -174,9 +181,10 @@ def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="
     row["path"] = "batch" if any(b.sizes is not None for b in batches) else "scene"
     # Every batch's sizes compile before the timed calls (a step compiles once per value).
     warmup = len(batches) if row["path"] == "batch" else WARMUP
-    first, times = _timed(call, steps, warmup)
+    first, times, kernel = _timed(call, steps, warmup)
     median = statistics.median(times)
     row.update(
+        **kernel,
         compile_s=first - median,
         samples_per_s=size / median,
         step_s_min=min(times),
