@@ -34,7 +34,12 @@ from sdwrap import benchmark, compile_cache, console, huge_pages, zoo
 from sdwrap.centrelines import training_centreline
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
-from sdwrap.diagnostics import misses_by_speed, mode_diagnostics, summarise_modes
+from sdwrap.diagnostics import (
+    NEAR_TIE_M,
+    misses_by_speed,
+    mode_diagnostics,
+    summarise_modes,
+)
 from sdwrap.models.lanegcn import sideways_move
 from sdwrap.training.data import epoch_batches, evaluation_shards
 from sdwrap.wrapper import frame_of_training_centreline
@@ -181,6 +186,7 @@ def main(argv):
                 f"{100 * np.min(s['win_share']):.1f}",
                 _fmt(100 * s["top1_share"], 1) if ranked else "-",
                 f"{s['top1_rank']:.2f}" if ranked else "-",
+                f"{s['top1_rank_beyond_tie']:.2f}" if ranked else "-",
                 f"{s['cv_rank']:.2f}",
                 f"{s['prob_travel_corr']:.2f}" if ranked else "-",
                 _fmt(s["sorted_probability"][:3]) if ranked else "-",
@@ -208,7 +214,8 @@ def main(argv):
         f"# Modes on {scenes} scenes of {where}",
         "win share: % of scenes in which each mode (0..K-1) is the min-FDE mode; most probable: "
         "% in which it has the highest probability; top-1 rank: "
-        "the most probable mode's endpoint-error rank (0 = best; random 2.5); CV-nearest "
+        "the most probable mode's endpoint-error rank (0 = best; random 2.5); ties within: "
+        "the same, counting only modes that end more than that much closer; CV-nearest "
         "rank: that of the mode ending nearest the TV's constant-velocity endpoint (a ranking "
         "by the TV's own kinematics, no probabilities); corr: mean "
         "per-scene correlation of probability and path length; '-': no ranking probabilities.",
@@ -221,6 +228,7 @@ def main(argv):
                 "least [%]",
                 "most probable per mode [%]",
                 "top-1 rank",
+                f"top-1 rank, ties within {NEAR_TIE_M} m",
                 "CV-nearest rank",
                 "corr(p, length)",
                 "top-3 mean sorted p",

@@ -66,7 +66,12 @@ def mode_diagnostics(
     }
 
 
-def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
+NEAR_TIE_M = 0.5
+
+
+def summarise_modes(
+    values: dict[str, np.ndarray], near_tie_m: float = NEAR_TIE_M
+) -> dict[str, object]:
     """Host-side summary of stacked `mode_diagnostics` results (leading axis: scenes).
 
     Returns: 'scenes' (with a winner); 'win_share' (K,) the share of those scenes in which each
@@ -77,7 +82,9 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
     sorted high to low (near-equal rows: the weights hardly depend on the scene);
     'top1_rank' its mean (random ranking: (K - 1) / 2); 'prob_travel_corr' the mean over scenes
     of the Pearson correlation between the modes' probabilities and their path lengths;
-    'cv_rank' the mean rank of the mode nearest the constant-velocity endpoint.
+    'cv_rank' the mean rank of the mode nearest the constant-velocity endpoint;
+    'top1_rank_beyond_tie' the top-1 rank counting only the modes that end more than
+    `near_tie_m` closer than the most probable one (how much of the rank near-ties make).
     """
     winner = np.asarray(values["winner"])
     mask = np.asarray(values["mode_mask"])
@@ -90,6 +97,9 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
     endpoint = np.where(mask[..., None], np.asarray(values["endpoint"]), np.nan)
     p = np.where(mask, np.asarray(values["probability"]), np.nan)
     travel = np.where(mask, np.asarray(values["travel"]), np.nan)
+    fde = np.asarray(values["fde"])[have]
+    top_fde = np.take_along_axis(fde, top1[:, None], axis=1)[:, 0]
+    beyond_tie = np.sum(fde < top_fde[:, None] - near_tie_m, axis=1)
     return {
         "scenes": scenes,
         "win_share": win_share,
@@ -101,6 +111,7 @@ def summarise_modes(values: dict[str, np.ndarray]) -> dict[str, object]:
         "top1_rank": float(np.nanmean(np.asarray(values["top1_rank"])[have])),
         "prob_travel_corr": _mean_row_correlation(p[have], travel[have]),
         "cv_rank": float(np.nanmean(np.asarray(values["cv_rank"])[have])),
+        "top1_rank_beyond_tie": float(np.mean(beyond_tie)) if scenes else float("nan"),
     }
 
 

@@ -96,6 +96,11 @@ def test_summary_counts_wins_and_a_constant_weighting():
     assert s["prob_travel_corr"] == pytest.approx(1.0)
     np.testing.assert_allclose(s["sorted_probability"], [3 / 6, 2 / 6, 1 / 6], atol=1e-6)
     assert s["top1_rank"] == pytest.approx((2 + 1 + 2) / 3)
+    # Every mode the top one loses to ends more than 0.5 m closer: the same rank.
+    assert s["top1_rank_beyond_tie"] == pytest.approx((2 + 1 + 2) / 3)
+    # With a 5 m tolerance the mode 2 m closer (10 m, against 30 m, for 19 m) is a tie.
+    wide = summarise_modes(values, near_tie_m=5.0)
+    assert wide["top1_rank_beyond_tie"] == pytest.approx((1 + 1 + 2) / 3)
     np.testing.assert_allclose(s["endpoint_std"][:, 0], 0.0, atol=1e-5)
 
 
