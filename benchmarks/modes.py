@@ -35,6 +35,7 @@ from sdwrap.centrelines import training_centreline
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.diagnostics import (
+    MISS_M,
     NEAR_TIE_M,
     misses_by_speed,
     mode_diagnostics,
@@ -187,6 +188,7 @@ def main(argv):
                 _fmt(100 * s["top1_share"], 1) if ranked else "-",
                 f"{s['top1_rank']:.2f}" if ranked else "-",
                 f"{s['top1_rank_beyond_tie']:.2f}" if ranked else "-",
+                f"{s['top1_rank_hittable']:.2f} ({100 * s['hittable']:.0f}%)" if ranked else "-",
                 f"{s['cv_rank']:.2f}",
                 f"{s['prob_travel_corr']:.2f}" if ranked else "-",
                 _fmt(s["sorted_probability"][:3]) if ranked else "-",
@@ -215,7 +217,8 @@ def main(argv):
         "win share: % of scenes in which each mode (0..K-1) is the min-FDE mode; most probable: "
         "% in which it has the highest probability; top-1 rank: "
         "the most probable mode's endpoint-error rank (0 = best; random 2.5); ties within: "
-        "the same, counting only modes that end more than that much closer; CV-nearest "
+        "the same, counting only modes that end more than that much closer; best mode within: "
+        "the same over the scenes some mode hits (where the ranking decides MR1); CV-nearest "
         "rank: that of the mode ending nearest the TV's constant-velocity endpoint (a ranking "
         "by the TV's own kinematics, no probabilities); corr: mean "
         "per-scene correlation of probability and path length; '-': no ranking probabilities.",
@@ -229,6 +232,7 @@ def main(argv):
                 "most probable per mode [%]",
                 "top-1 rank",
                 f"top-1 rank, ties within {NEAR_TIE_M} m",
+                f"top-1 rank, best mode within {MISS_M:g} m (share)",
                 "CV-nearest rank",
                 "corr(p, length)",
                 "top-3 mean sorted p",

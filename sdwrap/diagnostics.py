@@ -84,7 +84,10 @@ def summarise_modes(
     of the Pearson correlation between the modes' probabilities and their path lengths;
     'cv_rank' the mean rank of the mode nearest the constant-velocity endpoint;
     'top1_rank_beyond_tie' the top-1 rank counting only the modes that end more than
-    `near_tie_m` closer than the most probable one (how much of the rank near-ties make).
+    `near_tie_m` closer than the most probable one (how much of the rank near-ties make);
+    'top1_rank_hittable' the top-1 rank over the scenes whose best mode ends within `MISS_M`
+    (where the ranking decides MR1, and where LaneGCN's official hinge trains the scores: its
+    `cls_th` is the same 2 m) and 'hittable' their share.
     """
     winner = np.asarray(values["winner"])
     mask = np.asarray(values["mode_mask"])
@@ -100,6 +103,8 @@ def summarise_modes(
     fde = np.asarray(values["fde"])[have]
     top_fde = np.take_along_axis(fde, top1[:, None], axis=1)[:, 0]
     beyond_tie = np.sum(fde < top_fde[:, None] - near_tie_m, axis=1)
+    hittable = np.min(fde, axis=1) <= MISS_M
+    rank = np.asarray(values["top1_rank"])[have]
     return {
         "scenes": scenes,
         "win_share": win_share,
@@ -108,10 +113,12 @@ def summarise_modes(
         "endpoint_std": np.nanstd(endpoint[have], axis=0),
         "mean_probability": np.nanmean(p[have], axis=0),
         "sorted_probability": np.nanmean(-np.sort(-np.nan_to_num(p[have], nan=-1.0)), axis=0),
-        "top1_rank": float(np.nanmean(np.asarray(values["top1_rank"])[have])),
+        "top1_rank": float(np.nanmean(rank)),
         "prob_travel_corr": _mean_row_correlation(p[have], travel[have]),
         "cv_rank": float(np.nanmean(np.asarray(values["cv_rank"])[have])),
         "top1_rank_beyond_tie": float(np.mean(beyond_tie)) if scenes else float("nan"),
+        "top1_rank_hittable": float(np.mean(rank[hittable])) if hittable.any() else float("nan"),
+        "hittable": float(np.mean(hittable)) if scenes else float("nan"),
     }
 
 

@@ -104,6 +104,21 @@ def test_summary_counts_wins_and_a_constant_weighting():
     np.testing.assert_allclose(s["endpoint_std"][:, 0], 0.0, atol=1e-5)
 
 
+def test_hittable_rank_leaves_out_the_scenes_no_mode_reaches():
+    """Modes end 10 / 20 / 30 m ahead, mode 2 most probable. Ground truth at 19 m: the best
+    mode (20 m) hits, the top one ranks 2. At 45 m every mode misses (the best ends 15 m off)
+    and the top one ranks 0: in the plain rank, not in the rank of the hittable scenes."""
+    pred = _prediction([10, 20, 30], [1 / 6, 2 / 6, 3 / 6])
+    values = jax.tree.map(
+        lambda *x: np.stack(x),
+        *[jax.tree.map(np.asarray, mode_diagnostics(pred, _scene(x))) for x in (19.0, 45.0)],
+    )
+    s = summarise_modes(values)
+    assert s["top1_rank"] == pytest.approx(1.0)
+    assert s["top1_rank_hittable"] == pytest.approx(2.0)
+    assert s["hittable"] == pytest.approx(0.5)
+
+
 def test_misses_by_speed_split_mr1_from_the_best_modes_floor():
     """Modes end 10 / 20 / 30 m ahead, mode 0 most probable. Slow TV (3 m/s) ending at 10.5 m:
     top-1 hits. TVs at 12 m/s ending at 19 and 31 m: top-1 misses, the best mode hits in both.
