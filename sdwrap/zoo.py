@@ -93,9 +93,12 @@ REPRODUCE_TRAIN_CONFIGS = {
     # -> 0.601 m (0.45x CA's), ORP 2.6 -> 2.6%, MR1 59.4 -> 56.6%. LaneGCN-DO and -NH take
     # this schedule too (their README rows: 10).
     "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=18, lr_boundaries=(14,)),
-    # LaneGCN-SD's loop is slower than LaneGCN's (1.5 against 1.8-1.9 steps/s): 10 epochs took
-    # 75.8 min (2026-12-22), so it gets the 8 that fit the hour.
-    "lanegcn_sd": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=8, lr_boundaries=(6,)),
+    # LaneGCN-SD scene by scene (1.5 against LaneGCN's 1.8-1.9 steps/s) got the 8 epochs that
+    # fit its hour (2026-12-22). On the flat batch, sized in the frame of C*, it takes
+    # LaneGCN's 18 (drop after 14): 46.3 min (2026-12-24, 500 val scenes): minADE 0.606 ->
+    # 0.543 m, MR1 57.0 -> 51.4%, ORP 0.0% on the original and every attack as before, every
+    # own head winning at least 10.8% (one never did), top-1 rank 1.54 -> 1.68.
+    "lanegcn_sd": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=18, lr_boundaries=(14,)),
     # MultiPath++ (winner-takes-all, `MODEL_OVERRIDES`): 32 epochs against 24 (2026-12-22, 500
     # val scenes): minADE 0.684 -> 0.691 m (within the epoch-to-epoch spread), MR1 60.0 ->
     # 56.4%, top-1 rank 1.52 -> 1.44, in 49.5 min. A second drop, x0.03 from epoch 28 (the
@@ -112,9 +115,10 @@ REPRODUCE_TRAIN_CONFIGS = {
 # Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 18
 # epochs in 53.7 min with the flat batch, the end-of-run report included, a test suite
 # sharing the machine for its first three; 13 scene by scene took 46.4 with huge pages and
-# 10 took 66.5 without them) and LaneGCN-SD (2026-12-22: its 8 epochs
-# in 58.9 min, the first, which builds every scene's graph, in 10.8, the others in about 7
-# each with their validation) and MultiPath++
+# 10 took 66.5 without them) and LaneGCN-SD (2026-12-24: its 18 epochs on the flat batch
+# in 46.3 min, stopped and resumed once after its 7th, on a machine of the same kind on which
+# the first epoch took 5.5 min and the others about 2.5 with their validation; 8 scene by
+# scene took 58.9 on 2026-12-22) and MultiPath++
 # (2026-12-22: its 32 epochs in 49.5 min, with the winner-takes-all loss, and in 53 with the
 # second lr drop and the machine otherwise idle but for short evaluations; 24 with the mixture
 # NLL took 56.6 with a niced test suite sharing the machine, 24 with winner-takes-all 36.6) and
@@ -123,7 +127,7 @@ REPRODUCE_TRAIN_CONFIGS = {
 # estimated from the small budget's minutes, in proportion to the epochs and scaled by the
 # 60 / 47 that LaneGCN's measurement of 2026-12-22 came out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
-    "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 59, "mpp": 53, "mpp_sd": 59,
+    "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "mpp": 53, "mpp_sd": 59,
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(

@@ -110,14 +110,14 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
         zoo.train_config("mpp", "huge")
     # Every row's reproduce budget is at most the hour the issue allows.
     assert all(m <= 60 for m in minutes.values()), minutes
-    # The SD twins' slower loops get fewer epochs in the hour; the DO and NH twins are
-    # Cartesian and train like their family.
+    # The SD twins' loops are slower: at most their family's epochs in the hour (LaneGCN-SD,
+    # on the flat batch, the same); the NH twins are Cartesian and train like their family.
     for family in zoo.FAMILIES:
         sd, cartesian = (
             zoo.train_config(f"{family}_sd", "reproduce"),
-            zoo.train_config(f"{family}_do", "reproduce"),
+            zoo.train_config(f"{family}_nh", "reproduce"),
         )
-        assert sd.epochs < cartesian.epochs == zoo.train_config(family, "reproduce").epochs
+        assert sd.epochs <= cartesian.epochs == zoo.train_config(family, "reproduce").epochs
         assert sd.lr_boundaries[0] < sd.epochs
         assert zoo.train_config(f"{family}_sd") == zoo.train_config(family)
 
