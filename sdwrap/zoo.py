@@ -111,6 +111,14 @@ REPRODUCE_TRAIN_CONFIGS = {
     # MultiPath++-SD's loop is slower than MultiPath++'s (the small budget: 25 against 21 min
     # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
     "mpp_sd": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=20, lr_boundaries=(15,)),
+    # MultiPath++-DO sees the TV's history in half its samples; at MultiPath++'s 32 epochs it
+    # was at 1.31x its minADE, and its curve matched MultiPath++'s at equal samples with the
+    # history. With twice the epochs, the drops at the same fractions (2026-12-24, 500 val
+    # scenes, 53.8 min): minADE 0.857 -> 0.645 m (0.99x MultiPath++'s), ORP 6.8 -> 3.7%, MR1
+    # 67.6 -> 56.8%, still 67-77% off the road under the attacks.
+    "mpp_do": dataclasses.replace(
+        TRAIN_CONFIGS["mpp"], epochs=64, lr_boundaries=(48, 56), lr_factors=(0.3, 0.03)
+    ),
 }
 # Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 18
 # epochs in 53.7 min with the flat batch, the end-of-run report included, a test suite
@@ -123,11 +131,14 @@ REPRODUCE_TRAIN_CONFIGS = {
 # second lr drop and the machine otherwise idle but for short evaluations; 24 with the mixture
 # NLL took 56.6 with a niced test suite sharing the machine, 24 with winner-takes-all 36.6) and
 # MultiPath++-SD (2026-12-22: its 20 epochs in 59.4 min, a test suite sharing the machine for
-# the last 23); the others
+# the last 23) and MultiPath++-DO (2026-12-24: its 64 epochs in 53.8 min, benchmark runs
+# sharing the machine for 20). LaneGCN-SD's and MultiPath++-DO's were measured on a machine
+# of the same kind whose train steps ran 1.3-2.7x those of the machine the others were
+# measured on (`benchmarks/train_speed.py`; README); the others
 # estimated from the small budget's minutes, in proportion to the epochs and scaled by the
 # 60 / 47 that LaneGCN's measurement of 2026-12-22 came out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
-    "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "mpp": 53, "mpp_sd": 59,
+    "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "mpp": 53, "mpp_sd": 59, "mpp_do": 54,
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
@@ -231,8 +242,9 @@ def train_config(name: str, config: str = "small", **overrides) -> TrainConfig:
         key = name
     else:
         family, frame, _ = parse_model_name(name)
-        # The SD twin's own budget where it has one.
-        key = f"{family}_sd" if frame == "sd" and f"{family}_sd" in table else family
+        # The row's own budget where it has one (the SD twin's, a DO row's), else its family's.
+        own = f"{family}_sd" if frame == "sd" else name
+        key = own if own in table else family
     if key not in table:
         raise ValueError(f"no {config} training config for {name!r}")
     return dataclasses.replace(table[key], **overrides)

@@ -120,6 +120,14 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
         assert sd.epochs <= cartesian.epochs == zoo.train_config(family, "reproduce").epochs
         assert sd.lr_boundaries[0] < sd.epochs
         assert zoo.train_config(f"{family}_sd") == zoo.train_config(family)
+    # MultiPath++-DO sees the TV's history in half its samples: twice MultiPath++'s epochs
+    # give it the same number of samples with the history, its drops at the same fractions.
+    do, cartesian = zoo.train_config("mpp_do", "reproduce"), zoo.train_config("mpp", "reproduce")
+    assert do.epochs == 2 * cartesian.epochs
+    assert tuple(2 * b for b in cartesian.lr_boundaries) == do.lr_boundaries
+    assert do.lr_factors == cartesian.lr_factors
+    assert zoo.train_config("lanegcn_do", "reproduce") == zoo.train_config("lanegcn", "reproduce")
+    assert zoo.train_config("mpp_do") == zoo.train_config("mpp")
 
 
 def test_lanegcn_sd_trains_with_fewer_actors_supervised_and_the_same_parameters():
