@@ -91,7 +91,7 @@ REPRODUCE_TRAIN_CONFIGS = {
     # sized by `SizeLevels`) the loop ran 3.6-4.8 steps/s inside its epochs against 2.9-3.4,
     # and 18 epochs (drop after 14) took 53.7 min (2026-12-24, 500 val scenes): minADE 0.662
     # -> 0.601 m (0.45x CA's), ORP 2.6 -> 2.6%, MR1 59.4 -> 56.6%. LaneGCN-DO and -NH take
-    # this schedule too (their README rows: 10).
+    # this schedule too (LaneGCN-DO, 2026-12-24: 0.601 m, 1.00x LaneGCN's; -NH's row: 10).
     "lanegcn": dataclasses.replace(TRAIN_CONFIGS["lanegcn"], epochs=18, lr_boundaries=(14,)),
     # LaneGCN-SD scene by scene (1.5 against LaneGCN's 1.8-1.9 steps/s) got the 8 epochs that
     # fit its hour (2026-12-22). On the flat batch, sized in the frame of C*, it takes
