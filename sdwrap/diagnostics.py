@@ -95,16 +95,13 @@ def summarise_modes(
     have = winner >= 0
     scenes = int(have.sum())
     win_share = np.bincount(winner[have], minlength=k)[:k] / max(scenes, 1)
-    top1 = np.asarray(values["top1"])[have]
+    fde, top1, top_fde, rank = _scored(values, have)
     top1_share = np.bincount(top1, minlength=k)[:k] / max(scenes, 1)
     endpoint = np.where(mask[..., None], np.asarray(values["endpoint"]), np.nan)
     p = np.where(mask, np.asarray(values["probability"]), np.nan)
     travel = np.where(mask, np.asarray(values["travel"]), np.nan)
-    fde = np.asarray(values["fde"])[have]
-    top_fde = np.take_along_axis(fde, top1[:, None], axis=1)[:, 0]
     beyond_tie = np.sum(fde < top_fde[:, None] - near_tie_m, axis=1)
     hittable = np.min(fde, axis=1) <= MISS_M
-    rank = np.asarray(values["top1_rank"])[have]
     return {
         "scenes": scenes,
         "win_share": win_share,
@@ -120,6 +117,15 @@ def summarise_modes(
         "top1_rank_hittable": float(np.mean(rank[hittable])) if hittable.any() else float("nan"),
         "hittable": float(np.mean(hittable)) if scenes else float("nan"),
     }
+
+
+def _scored(values: dict[str, np.ndarray], have: np.ndarray):
+    """Of the scenes `have`: each mode's FDE (S, K), the most probable mode (S,), its FDE (S,)
+    and its endpoint-error rank (S,)."""
+    fde = np.asarray(values["fde"])[have]
+    top1 = np.asarray(values["top1"])[have]
+    top_fde = np.take_along_axis(fde, top1[:, None], axis=1)[:, 0]
+    return fde, top1, top_fde, np.asarray(values["top1_rank"])[have]
 
 
 def _mean_row_correlation(a: np.ndarray, b: np.ndarray) -> float:
@@ -145,11 +151,8 @@ def misses_by_speed(values: dict[str, np.ndarray], bins=SPEED_BINS_MPS) -> list[
     distance travelled, so a dataset of faster TVs misses more at the same 2 m threshold."""
     winner = np.asarray(values["winner"])
     have = winner >= 0
-    fde = np.asarray(values["fde"])[have]
-    top1 = np.asarray(values["top1"])[have]
+    fde, _, top_fde, rank = _scored(values, have)
     speed = np.asarray(values["tv_speed"])[have]
-    rank = np.asarray(values["top1_rank"])[have]
-    top_fde = np.take_along_axis(fde, top1[:, None], axis=1)[:, 0]
     best_fde = np.min(fde, axis=1)
     rows = []
     edges = (*bins, np.inf)

@@ -78,6 +78,18 @@ def _family(name: str) -> str:
 # The `reproduce` budget: the `small` models trained for up to an hour each on 2 CPU cores, for
 # the benchmark's learned rows (`--config=reproduce`); the lr drops as in the small budget, at
 # about three quarters of the run.
+def _times_the_epochs(config: TrainConfig, factor: int) -> TrainConfig:
+    """`config` trained `factor` times as many epochs, its lr drops at the same fractions."""
+    return dataclasses.replace(
+        config,
+        epochs=factor * config.epochs,
+        lr_boundaries=tuple(factor * b for b in config.lr_boundaries),
+    )
+
+
+_MPP_REPRODUCE = dataclasses.replace(
+    TRAIN_CONFIGS["mpp"], epochs=32, lr_boundaries=(24, 28), lr_factors=(0.3, 0.03)
+)
 REPRODUCE_TRAIN_CONFIGS = {
     "lane_scorer": TRAIN_CONFIGS["lane_scorer"],
     # A second drop, x0.01 from epoch 9 (as MultiPath++'s below; 2026-12-23, 500 val scenes,
@@ -105,9 +117,7 @@ REPRODUCE_TRAIN_CONFIGS = {
     # same run to there): minADE 0.691 -> 0.654 m (0.49x CA's; the last four epochs
     # 0.651-0.661, against 0.677-0.704), ORP 4.3 -> 4.2%, MR1 56.4 -> 57.8%, top-1 rank 1.44
     # -> 1.46, in 53 min.
-    "mpp": dataclasses.replace(
-        TRAIN_CONFIGS["mpp"], epochs=32, lr_boundaries=(24, 28), lr_factors=(0.3, 0.03)
-    ),
+    "mpp": _MPP_REPRODUCE,
     # MultiPath++-SD's loop is slower than MultiPath++'s (the small budget: 25 against 21 min
     # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
     "mpp_sd": dataclasses.replace(TRAIN_CONFIGS["mpp"], epochs=20, lr_boundaries=(15,)),
@@ -116,9 +126,7 @@ REPRODUCE_TRAIN_CONFIGS = {
     # history. With twice the epochs, the drops at the same fractions (2026-12-24, 500 val
     # scenes, 53.8 min): minADE 0.857 -> 0.645 m (0.99x MultiPath++'s), ORP 6.8 -> 3.7%, MR1
     # 67.6 -> 56.8%, still 67-77% off the road under the attacks.
-    "mpp_do": dataclasses.replace(
-        TRAIN_CONFIGS["mpp"], epochs=64, lr_boundaries=(48, 56), lr_factors=(0.3, 0.03)
-    ),
+    "mpp_do": _times_the_epochs(_MPP_REPRODUCE, 2),
 }
 # Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 18
 # epochs in 53.7 min with the flat batch, the end-of-run report included, a test suite
