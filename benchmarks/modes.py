@@ -1,13 +1,17 @@
 """Which modes of each row win, and whether its probabilities rank them.
 
-    python benchmarks/modes.py [--models=mpp,mpp_sd,...] [--max_scenes=500] [--data=sumo:]
+    python benchmarks/modes.py [--models=mpp,mpp_sd,...] [--max_scenes=500] [--skip_scenes=0]
+        [--data=sumo:]
         [--config=small|reproduce]
 
 For every row, on `--max_scenes` scenes of the split (see the flag), two views:
   model   the predictor's own K modes in its training frame (the TV frame for a Cartesian row,
           the frame of the ground-truth centreline C* for an SD row), i.e. its anchors / heads;
   output  what the benchmark scores: the Cartesian prediction, or an SD row's K-hat = 6 after
-          greedy sampling over its N x K candidates with the lane scorer's prior.
+          greedy sampling over its N x K candidates with the lane scorer's prior, ranked by the
+          row's probability of a hit within 2 m (`aggregate.rank_by_hit_probability`); for an
+          SD row also "output, own ranking", the same before that ranking (a Cartesian row's
+          is its model view).
 Per view: how often each mode is the min-FDE mode, the mean endpoint-error rank of the most
 probable mode (0 = best, random = 2.5 for six modes), the mean correlation between a mode's
 probability and its path length, the mean sorted probabilities, and each mode's endpoint mean
@@ -63,6 +67,11 @@ flags.DEFINE_integer(
     "scenes (0: all): the first ones of the embedded SUMO data, of a dataset in files or logs "
     "a sample across them (--sample_seed)",
 )  # fmt: skip
+flags.DEFINE_integer(
+    "skip_scenes", 0,
+    "leave out the first this many (e.g. 500: scenes held out from the README's tables, which "
+    "take the first 500 val scenes)",
+)  # fmt: skip
 flags.DEFINE_integer("sample_seed", 0, "seed of the --max_scenes sample of a dataset's units")
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
@@ -114,6 +123,7 @@ def _sideways_rows(values) -> list[list[str]]:
 
 
 SIDEWAYS_M = (3.5, 7.5, 12.0)
+OWN_RANKING = "output, own ranking"
 
 
 def _output_view(entry: benchmark.Entry, prior):
@@ -126,22 +136,27 @@ def _output_view(entry: benchmark.Entry, prior):
     return jax.jit(jax.vmap(one))
 
 
-def _collect(steps, entry, reader, scenes: int) -> dict[str, dict[str, np.ndarray]]:
+def _collect(steps, entry, reader, scenes: int, skip: int = 0) -> dict[str, dict[str, np.ndarray]]:
+    """Each view's per-scene values on scenes skip .. skip + scenes - 1 of `reader`."""
     size = min(FLAGS.batch_size, scenes)
     batches = epoch_batches(reader, size, shuffle=False, pad_remainder=True)
     parts: dict[str, list[dict[str, np.ndarray]]] = {view: [] for view in steps}
+    first = skip // size  # the batch holding scene `skip`; the ones before are not run
     for i, batch in enumerate(batches):
-        if i >= math.ceil(scenes / size):
+        if i >= math.ceil((skip + scenes) / size):
             break
+        if i < first:
+            continue
         keep = np.asarray(batch.example.mask)
         ex = batch.example
         graph = benchmark.batch_graphs(entry, ex.scene, keep.size)
         for view, step in steps.items():
             out = step(ex.scene, ex.centrelines, graph)
             parts[view].append({k: np.asarray(v)[keep] for k, v in out.items()})
-    # The last batch may reach past `scenes`: keep exactly the first `scenes`.
+    # The first and last batches may reach past the range: keep exactly its scenes.
+    start = skip - first * size
     return {
-        view: {k: np.concatenate([p[k] for p in ps])[:scenes] for k in ps[0]}
+        view: {k: np.concatenate([p[k] for p in ps])[start : start + scenes] for k in ps[0]}
         for view, ps in parts.items()
     }
 
@@ -152,10 +167,12 @@ def _fmt(values, digits=2) -> str:
 
 def main(argv):
     del argv
-    reader = ShardReader(
-        evaluation_shards(FLAGS.data, FLAGS.split, FLAGS.max_scenes, FLAGS.sample_seed)
-    )
-    scenes = min(len(reader), FLAGS.max_scenes) if FLAGS.max_scenes else len(reader)
+    wanted = FLAGS.max_scenes and FLAGS.max_scenes + FLAGS.skip_scenes
+    reader = ShardReader(evaluation_shards(FLAGS.data, FLAGS.split, wanted, FLAGS.sample_seed))
+    if FLAGS.skip_scenes >= len(reader):
+        raise app.UsageError(f"--skip_scenes={FLAGS.skip_scenes}: the data has {len(reader)}")
+    scenes = len(reader) - FLAGS.skip_scenes
+    scenes = min(scenes, FLAGS.max_scenes) if FLAGS.max_scenes else scenes
     wants_sd = any(n.endswith("_sd") for n in FLAGS.models)
     prior = zoo.lane_scorer_prior(reader, FLAGS.runs, FLAGS.config) if wants_sd else None
     summary_rows, detail, records, skipped, speed_rows = [], [], [], [], []
@@ -171,12 +188,13 @@ def main(argv):
             skipped.append(f"{name}: {error}")
             continue
         steps = {"output": _output_view(entry, prior)}
-        if r is not None and r.frame == "sd":
-            steps = {"model": _model_view(r), **steps}
-        views = _collect(steps, entry, reader, scenes)
-        if r is not None and r.frame != "sd":
-            # A Cartesian row's own modes are what the benchmark scores: computed once.
-            views = {"model": views["output"], **views}
+        if r is not None:
+            own = _output_view(r.entry("model"), prior)
+            # A Cartesian row's own modes, in its own order, are its output before the ranking.
+            steps = (
+                {"model": _model_view(r), OWN_RANKING: own} if r.frame == "sd" else {"model": own}
+            ) | steps
+        views = _collect(steps, entry, reader, scenes, FLAGS.skip_scenes)
         for view, values in views.items():
             s = summarise_modes(values)
             records.append({"model": entry.name, "view": view, **jax.tree.map(
@@ -187,6 +205,7 @@ def main(argv):
                 f"{100 * np.min(s['win_share']):.1f}",
                 _fmt(100 * s["top1_share"], 1) if ranked else "-",
                 f"{s['top1_rank']:.2f}" if ranked else "-",
+                f"{100 * s['mr1']:.1f}" if ranked else "-",
                 f"{s['top1_rank_beyond_tie']:.2f}" if ranked else "-",
                 f"{s['top1_rank_hittable']:.2f} ({100 * s['hittable']:.0f}%)" if ranked else "-",
                 f"{s['cv_rank']:.2f}",
@@ -210,10 +229,13 @@ def main(argv):
     sideways = None
     if wants_sd:  # data alone: what the SD rows' heads are trained on
         ca = zoo.entry("ca", reader)
-        sideways = _sideways_rows(_collect({"s": _sideways_view()}, ca, reader, scenes)["s"])
+        sideways = _sideways_rows(
+            _collect({"s": _sideways_view()}, ca, reader, scenes, FLAGS.skip_scenes)["s"]
+        )
     where = f"{FLAGS.data} {FLAGS.split}" if FLAGS.data.startswith("sumo") else FLAGS.data
     parts = [
-        f"# Modes on {scenes} scenes of {where}",
+        f"# Modes on {scenes} scenes of {where}"
+        + (f", after its first {FLAGS.skip_scenes}" if FLAGS.skip_scenes else ""),
         "win share: % of scenes in which each mode (0..K-1) is the min-FDE mode; most probable: "
         "% in which it has the highest probability; top-1 rank: "
         "the most probable mode's endpoint-error rank (0 = best; random 2.5); ties within: "
@@ -231,6 +253,7 @@ def main(argv):
                 "least [%]",
                 "most probable per mode [%]",
                 "top-1 rank",
+                "MR1 [%]",
                 f"top-1 rank, ties within {NEAR_TIE_M} m",
                 f"top-1 rank, best mode within {MISS_M:g} m (share)",
                 "CV-nearest rank",

@@ -12,7 +12,9 @@ The plan (which rows train, about how long) is printed first; the rows that are 
 evaluated first and each trained row as soon as it is trained, the tables and files rewritten
 each time.
 LaneGCN rows apply the temperature fitted for that checkpoint (`runs/<name>/calibration.json`,
-`sdwrap.calibration`); a trained run without one is resumed to fit it.
+`sdwrap.calibration`); a trained run without one is resumed to fit it. A learned row's output
+modes are ranked by its own probability of a hit within 2 m (`--ranking`; the README's ranking
+section).
 
 Table I: original scenes, minADE / minFDE / ORP / MR1 / MIED, for K-hat = 6 (Cartesian models
 and the SD models with greedy sampling, GS) and K-hat = N * 6 (SD, every candidate). Table II:
@@ -74,6 +76,12 @@ flags.DEFINE_enum(
     "config", "small", [c for c in zoo.CONFIGS if c != "paper"],
     "the learned rows' budget: small (the default, <= 30 min a row on 2 CPU cores; <runs>/<name>) "
     "or reproduce (up to an hour a row; <runs>/reproduce/<name>)",
+)  # fmt: skip
+flags.DEFINE_enum(
+    "ranking", zoo.DEFAULT_RANKING, list(zoo.RANKINGS),
+    "how a learned row's output modes are ranked (MR1, SOR and HOR take its top one; ORP "
+    "weighs by it): hit_probability, the row's own probability of ending within 2 m of each "
+    "mode (`aggregate.rank_by_hit_probability`), or model, its own mode probabilities",
 )  # fmt: skip
 flags.DEFINE_bool(
     "train_missing", True, "train the lane scorer and any requested model that has no checkpoint"
@@ -148,7 +156,7 @@ def _write(results, names, seconds, pending, mix, out: Path) -> None:
     header = (
         f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s of evaluation "
         f"({jax.device_count()} {jax.default_backend()} device(s)); learned rows: "
-        f"{FLAGS.config} budget; lane prior: "
+        f"{FLAGS.config} budget, modes ranked by {FLAGS.ranking.replace('_', ' ')}; lane prior: "
         f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}; attacks: "
         f"{results.convention} convention. "
         f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
@@ -197,7 +205,10 @@ def main(argv):
         for i, group in enumerate(groups):
             if group[0] in later:
                 _train(group[0])
-            entries = [zoo.entry(name, reader, FLAGS.runs, FLAGS.config) for name in group]
+            entries = [
+                zoo.entry(name, reader, FLAGS.runs, FLAGS.config, ranking=FLAGS.ranking)
+                for name in group
+            ]
             evaluated.update(zip(group, entries, strict=True))
             began = time.perf_counter()
             part = benchmark.run(

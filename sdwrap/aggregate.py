@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from sdwrap.metrics import renormalise_probabilities
+from sdwrap.metrics import MISS_THRESHOLD_M, renormalise_probabilities
 from sdwrap.scene import Prediction
 from sdwrap.wrapper import Candidates
 
@@ -64,6 +64,7 @@ __all__ = [
     "lane_scoring",
     "marginal_probabilities",
     "privileged",
+    "rank_by_hit_probability",
     "uniform_prior",
     "uniform_prior_all",
     "ward_ranks",
@@ -425,6 +426,40 @@ def clustering(
     valid = counts[order] > 0
     inverse_rank = jnp.where(valid, 1.0 / ranks[order], 0.0)
     return _prediction(centroids[order], inverse_rank, valid)
+
+
+# ----------------------------------------------------------------------------------------------
+# Ranking the output modes: by the probability of a hit.
+
+
+def rank_by_hit_probability(
+    prediction: Prediction, radius_m: float = MISS_THRESHOLD_M
+) -> Prediction:
+    """The same modes ranked by the predictor's own probability that the future ends within
+    `radius_m` of each mode's endpoint, best first; masked modes last, with probability 0.
+
+    A mode's probability from a winner-takes-all score (LaneGCN's hinge, MultiPath++'s
+    classification of the nearest anchor) is that of being the NEAREST mode, and modes that
+    split one likely future between them (speed profiles along a lane, a few metres apart) each
+    get a share of it, so the most probable one can be an outlier that no neighbour backs.
+    MR1 asks instead whether the top mode ends within 2 m. Taking the mixture as point masses
+    at the valid modes' endpoints e_j with probabilities p_j, that chance for mode k is
+    sum_j p_j [|e_j - e_k| <= radius_m] (mode k itself included); these are renormalised over
+    the valid modes. The default radius is MR1's own miss threshold, so no new parameter. The
+    trajectories are only reordered: minADE, minFDE and MIED are unchanged (its effect on
+    the learned rows, on val and on held-out test scenes: the README's ranking section).
+
+    Pure and jittable; vmap over scenes for a batch. Probabilities need not be normalised.
+    """
+    mask = jnp.asarray(prediction.mode_mask).astype(bool)
+    p = renormalise_probabilities(prediction.probabilities, mask)  # 0 at masked modes
+    # Masked modes' trajectories may hold anything, NaN included.
+    end = jnp.where(mask[:, None], prediction.trajectories[:, -1], 0.0)
+    near = jnp.linalg.norm(end[:, None] - end[None], axis=-1) <= radius_m
+    hit = jnp.where(mask, jnp.sum(jnp.where(near, p[None], 0.0), axis=-1), 0.0)
+    # Stable: equal hit probabilities keep the predictor's order; masked modes sort last.
+    order = jnp.argsort(jnp.where(mask, -hit, jnp.inf), stable=True)
+    return _prediction(prediction.trajectories[order], hit[order], mask[order])
 
 
 # ----------------------------------------------------------------------------------------------

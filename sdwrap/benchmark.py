@@ -69,7 +69,9 @@ class Entry:
     for it (the paper prints no MR1 for CA);
     view: the part of a scene the model reads (None: all of it), cut before the Frenet
     transform so that the wrapper transforms only that (CA's `baselines.tv_view`); the metrics
-    always see the whole scene."""
+    always see the whole scene;
+    ranking: applied to every prediction the entry outputs (a wrapped entry's after each
+    aggregation), e.g. `aggregate.rank_by_hit_probability`; None keeps the model's own."""
 
     name: str
     predict: Callable[[Scene, Any], Prediction]
@@ -77,13 +79,21 @@ class Entry:
     graph_fn: Callable = no_graph
     ranked: bool = True
     view: Callable[[Scene], Scene] | None = None
+    ranking: Callable[[Prediction], Prediction] | None = None
 
 
 Prior = Callable[[Scene, Centrelines], jax.Array]
 
 
 def predictions(entry: Entry, variants, prior: Prior | None, scene, lines, graph):
-    """{variant: Prediction} of one entry on one scene."""
+    """{variant: Prediction} of one entry on one scene, ranked by `entry.ranking`."""
+    out = _unranked_predictions(entry, variants, prior, scene, lines, graph)
+    if entry.ranking is None:
+        return out
+    return {v: entry.ranking(p) for v, p in out.items()}
+
+
+def _unranked_predictions(entry: Entry, variants, prior: Prior | None, scene, lines, graph):
     seen = scene if entry.view is None else entry.view(scene)
     if not entry.wrapped:
         return {UNWRAPPED: entry.predict(seen, graph)}

@@ -87,7 +87,8 @@ def summarise_modes(
     `near_tie_m` closer than the most probable one (how much of the rank near-ties make);
     'top1_rank_hittable' the top-1 rank over the scenes whose best mode ends within `MISS_M`
     (where the ranking decides MR1, and where LaneGCN's official hinge trains the scores: its
-    `cls_th` is the same 2 m) and 'hittable' their share.
+    `cls_th` is the same 2 m) and 'hittable' their share; 'mr1' the share whose most
+    probable mode ends more than `MISS_M` off (the benchmark's MR1 of these predictions).
     """
     winner = np.asarray(values["winner"])
     mask = np.asarray(values["mode_mask"])
@@ -116,6 +117,7 @@ def summarise_modes(
         "top1_rank_beyond_tie": float(np.mean(beyond_tie)) if scenes else float("nan"),
         "top1_rank_hittable": float(np.mean(rank[hittable])) if hittable.any() else float("nan"),
         "hittable": float(np.mean(hittable)) if scenes else float("nan"),
+        "mr1": float(np.mean(top_fde > MISS_M)) if scenes else float("nan"),
     }
 
 
@@ -141,7 +143,7 @@ def _mean_row_correlation(a: np.ndarray, b: np.ndarray) -> float:
 
 
 SPEED_BINS_MPS = (0.0, 5.0, 10.0, 15.0)
-MISS_M = 2.0  # metrics.miss_rate_top1's threshold
+MISS_M = metrics.MISS_THRESHOLD_M
 
 
 def misses_by_speed(values: dict[str, np.ndarray], bins=SPEED_BINS_MPS) -> list[dict]:

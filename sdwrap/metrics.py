@@ -40,7 +40,11 @@ import shapely
 
 from sdwrap.scene import Prediction, Scene
 
+# MR1's miss threshold: a miss is a top-1 endpoint error strictly above it (Argoverse's 2 m).
+MISS_THRESHOLD_M = 2.0
+
 __all__ = [
+    "MISS_THRESHOLD_M",
     "ade_at_min_fde",
     "edge_limit_of",
     "hard_off_road",
@@ -270,7 +274,7 @@ def miss_rate_top1(
     gt: jax.Array,
     gt_valid: jax.Array,
     mode_mask: jax.Array,
-    threshold_m: float = 2.0,
+    threshold_m: float = MISS_THRESHOLD_M,
 ) -> jax.Array:
     """MR1 per example: whether the most probable valid mode misses the gt endpoint.
 
@@ -678,7 +682,7 @@ def prediction_metrics(
     prediction: Prediction,
     scene: Scene,
     *,
-    miss_threshold_m: float = 2.0,
+    miss_threshold_m: float = MISS_THRESHOLD_M,
     edge_chunk: int = 32,
     off_road: bool = True,
     edge_limit: jax.Array | int | None = None,

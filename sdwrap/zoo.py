@@ -11,7 +11,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from sdwrap import baselines
+from sdwrap import aggregate, baselines
 from sdwrap.benchmark import Entry, Prior
 from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
@@ -368,6 +368,13 @@ def train_named_in_subprocess(
         )
 
 
+# How a learned row's output modes are ranked (`Entry.ranking`): by the predictor's own
+# probability of a hit within MR1's 2 m (`aggregate.rank_by_hit_probability`, the default), or
+# by its own mode probabilities, as the paper's rows are.
+RANKINGS = {"hit_probability": aggregate.rank_by_hit_probability, "model": None}
+DEFAULT_RANKING = "hit_probability"
+
+
 @dataclasses.dataclass(frozen=True)
 class Restored:
     """A named predictor from its newest good checkpoint: the model, its parameters and the
@@ -380,8 +387,12 @@ class Restored:
     frame: str
     history: str
 
-    def entry(self) -> Entry:
-        return Entry(display_name(self.name), self.predict, self.frame == "sd", self.net.graph_fn)
+    def entry(self, ranking: str = DEFAULT_RANKING) -> Entry:
+        """Its benchmark `Entry`, its output modes ranked by `RANKINGS[ranking]`."""
+        return Entry(
+            display_name(self.name), self.predict, self.frame == "sd", self.net.graph_fn,
+            ranking=RANKINGS[ranking],
+        )  # fmt: skip
 
     def predict(self, scene, graph):
         """The prediction the benchmark scores, in whatever frame `scene` is in."""
@@ -423,9 +434,11 @@ def entry(
     runs: str | Path = DEFAULT_RUNS,
     config: str = "small",
     workdir: str | Path | None = None,
+    ranking: str = DEFAULT_RANKING,
 ) -> Entry:
     """The benchmark `Entry` of a named model (learned ones from the newest checkpoint in
-    `workdir`, by default `<runs>/<name>`)."""
+    `workdir`, by default `<runs>/<name>`, their modes ranked by `RANKINGS[ranking]`; CA's
+    are unranked)."""
     if name == "ca":
         return Entry(
             DISPLAY[name], lambda scene, graph: baselines.ca(scene), False, ranked=False,
@@ -436,4 +449,6 @@ def entry(
             DISPLAY[name], lambda scene, graph: baselines.ca_in_frame(scene),
             True, ranked=False, view=baselines.tv_view,
         )  # fmt: skip
-    return restored(name, reader, runs, config, workdir).entry()
+    if ranking not in RANKINGS:
+        raise ValueError(f"unknown ranking {ranking!r}; expected one of {sorted(RANKINGS)}")
+    return restored(name, reader, runs, config, workdir).entry(ranking)

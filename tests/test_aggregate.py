@@ -1,6 +1,7 @@
 """Tests of sdwrap.aggregate: masks, NMS spacing (hypothesis, against a plain Python greedy
 oracle), normalisation, the UP / LS / privileged identities, k-means on separated clusters,
-the Ward ranking, the GS shortfall rule, and jit + vmap over a batch with 0..N_max valid
+the Ward ranking, the GS shortfall rule, the ranking by hit probability (against an
+oracle, frame-free), and jit + vmap over a batch with 0..N_max valid
 centrelines. Every variant is called jitted."""
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from sdwrap import aggregate as ag
+from sdwrap import metrics
+from sdwrap.scene import Prediction
 from sdwrap.wrapper import Candidates
 
 N, K, TF = 4, 6, 8
@@ -369,3 +372,69 @@ def test_aggregate_dispatch_errors():
             ag.aggregate(name, c)
     with pytest.raises(ValueError, match="centreline_index"):
         ag.aggregate("privileged", c)
+
+
+def _prediction_ending_at(ends, p, mask, garbage=np.nan):
+    """Straight-line modes from the origin to `ends` (K, 2); masked modes hold `garbage`."""
+    ends = np.asarray(ends, np.float32)
+    traj = np.linspace(0.0, 1.0, TF, dtype=np.float32)[None, :, None] * ends[:, None]
+    mask = np.asarray(mask, bool)
+    traj = np.where(mask[:, None, None], traj, garbage)
+    return Prediction(jnp.asarray(traj), jnp.asarray(p, jnp.float32), jnp.asarray(mask))
+
+
+rank_by_hit = jax.jit(ag.rank_by_hit_probability, static_argnames="radius_m")
+
+
+def test_hit_probability_puts_backed_modes_above_a_lone_more_probable_one():
+    """Two modes 1 m apart (0.3 each) against a lone one (0.4): the pair's 0.6 within 2 m wins,
+    so a future ending at the pair is a hit where the model's own top mode missed. A masked
+    mode of NaN trajectory and large probability, next to the lone one, counts nowhere."""
+    ends = [[10.0, 0.0], [30.0, 0.0], [31.0, 0.0], [10.5, 0.0]]
+    pred = _prediction_ending_at(ends, [0.4, 0.3, 0.3, 5.0], [True, True, True, False])
+    out = rank_by_hit(pred)
+    np.testing.assert_allclose(out.probabilities, [0.6 / 1.6, 0.6 / 1.6, 0.4 / 1.6, 0.0], 1e-6)
+    np.testing.assert_allclose(out.trajectories[:3, -1, 0], [30.0, 31.0, 10.0])
+    assert list(np.asarray(out.mode_mask)) == [True, True, True, False]
+    assert np.isfinite(np.asarray(out.trajectories)).all()
+    gt = np.linspace(0.0, 1.0, TF, dtype=np.float32)[:, None] * np.float32([30.5, 0.0])
+    miss = jax.jit(metrics.miss_rate_top1)
+    valid = np.ones(TF, bool)
+    assert float(miss(pred.trajectories, pred.probabilities, gt, valid, pred.mode_mask)) == 1.0
+    assert float(miss(out.trajectories, out.probabilities, gt, valid, out.mode_mask)) == 0.0
+
+
+def _hit_oracle(ends, p, mask, radius):
+    p = np.where(mask, p, 0.0) / p[mask].sum()
+    dist = np.linalg.norm(ends[:, None] - ends[None], axis=-1)
+    return np.array([p[mask & (dist[k] <= radius)].sum() if mask[k] else 0.0 for k in range(K)])
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    ends=hnp.arrays(np.float32, (K, 2), elements=st.sampled_from([-3.0, 0.0, 1.5, 2.0, 4.0])),
+    p=hnp.arrays(np.float32, K, elements=st.sampled_from([0.125, 0.25, 0.5, 1.0])),
+    mask=hnp.arrays(bool, K).filter(np.any),
+    # No distance between the grid's endpoints equals a radius, so rounding in the rigid
+    # motion cannot move a mode across it.
+    radius=st.sampled_from([0.0, 1.0, 2.2, 3.3]),
+    angle=st.floats(-np.pi, np.pi),
+)
+def test_hit_probability_is_the_mass_within_the_radius_and_ignores_the_frame(
+    ends, p, mask, radius, angle
+):
+    """Against a plain oracle: each valid mode's share of the valid probability ending within
+    `radius` of it, renormalised, sorted best first with the valid modes in front; the same
+    numbers after rotating and shifting the whole prediction (a rigid motion keeps distances)."""
+    out = rank_by_hit(_prediction_ending_at(ends, p, mask), radius_m=radius)
+    hit = _hit_oracle(ends, p, mask, radius)
+    got = np.asarray(out.probabilities)
+    np.testing.assert_allclose(np.sort(got)[::-1], np.sort(hit / hit.sum())[::-1], atol=1e-6)
+    assert np.all(np.diff(got) <= 1e-7) and list(np.asarray(out.mode_mask)) == sorted(
+        mask, reverse=True
+    )
+    kept = np.asarray(out.trajectories)[: mask.sum(), -1]
+    assert sorted(map(tuple, kept)) == sorted(map(tuple, ends[mask]))
+    c, s = np.cos(angle), np.sin(angle)
+    moved = _prediction_ending_at(ends @ np.float32([[c, s], [-s, c]]) + 7.0, p, mask)
+    np.testing.assert_allclose(rank_by_hit(moved, radius_m=radius).probabilities, got, atol=1e-5)

@@ -2,18 +2,21 @@
 the ones documented, and the script runs end to end on the real Argoverse 2 sample."""
 
 import dataclasses
+import functools
 import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import numpy as np
 import pytest
 from roads import AV2_SAMPLE
 
-from sdwrap import attack, benchmark, metrics, report
+from sdwrap import aggregate, attack, benchmark, metrics, report, zoo
 from sdwrap.data.shards import ShardReader
+from sdwrap.models.base import no_graph
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.training.data import epoch_batches
 
@@ -94,6 +97,34 @@ def test_rows_without_ranked_modes_print_no_top1_metrics(smooth_turn_results):
     assert ca and all(r["mr1_pct"] is None and r["hor_pct"] is None for r in ca)
     assert all(r["orp_pct"] is not None for r in ca)
     assert all(r["mr1_pct"] is not None for r in records if r["model"] == "CA-SD")
+
+
+def test_an_entrys_ranking_ranks_every_output_it_gives(smooth_turn_results):
+    """A wrapped entry's ranking is applied after each aggregation (here one that reverses the
+    modes, so that it shows whatever the scene); without one the outputs are the model's own."""
+    _, batch = smooth_turn_results
+    scene, lines = jax.tree.map(
+        lambda x: np.asarray(x)[0], (batch.example.scene, batch.example.centrelines)
+    )
+    reverse = functools.partial(jax.tree.map, lambda x: x[::-1])
+    own = benchmark.predictions(CA_SD, ("gs", "up_all"), None, scene, lines, None)
+    got = benchmark.predictions(
+        dataclasses.replace(CA_SD, ranking=reverse), ("gs", "up_all"), None, scene, lines, None
+    )
+    assert own.keys() == got.keys() == {"gs", "up_all"}
+    for v, p in own.items():
+        for a, b in zip(jax.tree.leaves(got[v]), jax.tree.leaves(reverse(p)), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_learned_rows_rank_by_hit_probability_unless_told_otherwise():
+    restored = zoo.Restored("lanegcn", SimpleNamespace(graph_fn=no_graph), None, 1.0,
+                            "cartesian", "full")  # fmt: skip
+    assert restored.entry().ranking is aggregate.rank_by_hit_probability
+    assert restored.entry("model").ranking is None
+    assert zoo.entry("ca", None).ranking is None and zoo.entry("ca_sd", None).ranking is None
+    with pytest.raises(ValueError, match="unknown ranking 'best'"):
+        zoo.entry("lanegcn", None, ranking="best")
 
 
 @pytest.mark.skipif(not AV2_SAMPLE.exists(), reason="AV2 sample not available")

@@ -132,6 +132,7 @@ def test_misses_by_speed_split_mr1_from_the_best_modes_floor():
     )  # fmt: skip
     np.testing.assert_allclose(values["tv_speed"], [3, 12, 12, 20], rtol=1e-6)
     rows = misses_by_speed(values)
+    assert summarise_modes(values)["mr1"] == pytest.approx(0.75)
     assert [r["scenes"] for r in rows] == [1, 0, 2, 1]
     assert [r["share"] for r in rows] == [0.25, 0.0, 0.5, 0.25]
     assert rows[0]["mr1"] == 0.0 and rows[2]["mr1"] == 1.0 and rows[3]["mr1"] == 1.0
