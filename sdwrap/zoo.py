@@ -140,13 +140,17 @@ REPRODUCE_TRAIN_CONFIGS = {
 # NLL took 56.6 with a niced test suite sharing the machine, 24 with winner-takes-all 36.6) and
 # MultiPath++-SD (2026-12-22: its 20 epochs in 59.4 min, a test suite sharing the machine for
 # the last 23) and MultiPath++-DO (2026-12-24: its 64 epochs in 53.8 min, benchmark runs
-# sharing the machine for 20). LaneGCN-SD's and MultiPath++-DO's were measured on a machine
+# sharing the machine for 20) and LaneGCN-DO (2026-12-24: its 18 epochs in 32.1 min, a test
+# suite sharing the machine for 17) and LaneGCN-NH (2026-12-24: its 18 epochs in 42.8 min,
+# benchmark runs and tests sharing the machine for about 25). LaneGCN-SD's, both DO rows'
+# and LaneGCN-NH's were measured on a machine
 # of the same kind whose train steps ran 1.3-2.7x those of the machine the others were
 # measured on (`benchmarks/train_speed.py`; README); the others
 # estimated from the small budget's minutes, in proportion to the epochs and scaled by the
 # 60 / 47 that LaneGCN's measurement of 2026-12-22 came out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
-    "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "mpp": 53, "mpp_sd": 59, "mpp_do": 54,
+    "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "lanegcn_do": 32, "lanegcn_nh": 43,
+    "mpp": 53, "mpp_sd": 59, "mpp_do": 54,
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
