@@ -446,8 +446,10 @@ def rank_by_hit_probability(
     at the valid modes' endpoints e_j with probabilities p_j, that chance for mode k is
     sum_j p_j [|e_j - e_k| <= radius_m] (mode k itself included); these are renormalised over
     the valid modes. The default radius is MR1's own miss threshold, so no new parameter. The
-    trajectories are only reordered: minADE, minFDE and MIED are unchanged (its effect on
-    the learned rows, on val and on held-out test scenes: the README's ranking section).
+    trajectories are only reordered: minADE, minFDE and MIED are unchanged. It is meant for
+    such winner-takes-all scores: a mixture density's weights (MultiPath++'s full NLL) already
+    price each component's own spread, which point masses leave out (its effect on the
+    learned rows, on val and on held-out val scenes: the README's ranking section).
 
     Pure and jittable; vmap over scenes for a batch. Probabilities need not be normalised.
     """

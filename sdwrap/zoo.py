@@ -373,8 +373,11 @@ def train_named_in_subprocess(
 
 
 # How a learned row's output modes are ranked (`Entry.ranking`): by the predictor's own
-# probability of a hit within MR1's 2 m (`aggregate.rank_by_hit_probability`, the default), or
-# by its own mode probabilities, as the paper's rows are.
+# probability of a hit within MR1's 2 m (`aggregate.rank_by_hit_probability`, the default) where
+# its scores are trained winner-takes-all (`Model.scores_nearest_mode`: LaneGCN, and MultiPath++
+# but for the mixture NLL, whose weights are a density's and stay as they are), or by its own
+# mode probabilities throughout, as the paper's rows are. Measured on 500 and on 1,000 held-out
+# val scenes in the README's ranking section.
 RANKINGS = {"hit_probability": aggregate.rank_by_hit_probability, "model": None}
 DEFAULT_RANKING = "hit_probability"
 
@@ -392,10 +395,11 @@ class Restored:
     history: str
 
     def entry(self, ranking: str = DEFAULT_RANKING) -> Entry:
-        """Its benchmark `Entry`, its output modes ranked by `RANKINGS[ranking]`."""
+        """Its benchmark `Entry`, its output modes ranked by `RANKINGS[ranking]` if its scores
+        are trained winner-takes-all (`Model.scores_nearest_mode`), else by its own."""
         return Entry(
             display_name(self.name), self.predict, self.frame == "sd", self.net.graph_fn,
-            ranking=RANKINGS[ranking],
+            ranking=RANKINGS[ranking] if self.net.scores_nearest_mode else None,
         )  # fmt: skip
 
     def predict(self, scene, graph):

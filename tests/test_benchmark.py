@@ -7,7 +7,6 @@ import json
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax
 import numpy as np
@@ -16,7 +15,7 @@ from roads import AV2_SAMPLE
 
 from sdwrap import aggregate, attack, benchmark, metrics, report, zoo
 from sdwrap.data.shards import ShardReader
-from sdwrap.models.base import no_graph
+from sdwrap.models import multipath
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
 from sdwrap.training.data import epoch_batches
 
@@ -117,11 +116,20 @@ def test_an_entrys_ranking_ranks_every_output_it_gives(smooth_turn_results):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_learned_rows_rank_by_hit_probability_unless_told_otherwise():
-    restored = zoo.Restored("lanegcn", SimpleNamespace(graph_fn=no_graph), None, 1.0,
-                            "cartesian", "full")  # fmt: skip
-    assert restored.entry().ranking is aggregate.rank_by_hit_probability
-    assert restored.entry("model").ranking is None
+def test_learned_rows_rank_by_hit_probability_where_their_scores_pick_the_nearest_mode():
+    """LaneGCN, and MultiPath++ but for its mixture NLL (a density's weights keep their order:
+    MultiPath++-SD at the reproduce budget); `--ranking=model` keeps every row's own."""
+
+    def ranking(net, option=zoo.DEFAULT_RANKING):
+        return zoo.Restored("lanegcn", net, None, 1.0, "cartesian", "full").entry(option).ranking
+
+    hit = aggregate.rank_by_hit_probability
+    assert ranking(zoo.model("lanegcn", "reproduce")) is hit
+    assert ranking(zoo.model("mpp", "reproduce")) is hit  # winner-takes-all
+    assert ranking(zoo.model("mpp", "reproduce", "sd")) is None  # mixture NLL
+    with_head = dataclasses.replace(multipath.CONFIGS["small"], ranking_head=True)
+    assert ranking(multipath.multipath_model(with_head)) is hit
+    assert ranking(zoo.model("lanegcn", "reproduce"), "model") is None
     assert zoo.entry("ca", None).ranking is None and zoo.entry("ca_sd", None).ranking is None
     with pytest.raises(ValueError, match="unknown ranking 'best'"):
         zoo.entry("lanegcn", None, ranking="best")

@@ -55,6 +55,11 @@ class Model:
     calibrate_probabilities: `apply`'s probabilities only rank the modes (scores not trained as
       a likelihood), so training fits them a temperature (`sdwrap.calibration`) that evaluation
       and the benchmark apply.
+    scores_nearest_mode: its probabilities are trained as the chance that a mode is the one
+      nearest the ground truth (winner-takes-all scores: LaneGCN's hinge, MultiPath++'s
+      winner-takes-all or classifier losses), not as a mixture density's weights; the
+      benchmark ranks such a model's output by the chance of a hit
+      (`sdwrap.aggregate.rank_by_hit_probability`).
     config: the settings it was built from (a dataclass, or None): recorded with every
       checkpoint, so that a checkpoint is never restored into a model built differently with
       the same parameter shapes (another output frame or loss, say).
@@ -70,4 +75,5 @@ class Model:
     batch_loss: Callable | None = None
     batch_apply: Callable | None = None
     calibrate_probabilities: bool = False
+    scores_nearest_mode: bool = False
     config: Any = None

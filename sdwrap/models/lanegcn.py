@@ -967,6 +967,7 @@ def lanegcn_model(
         # The max-margin term leaves scores only `margin` apart: a softmax over them is not a
         # likelihood.
         calibrate_probabilities=True,
+        scores_nearest_mode=True,  # the hinge and the cross-entropy both score the best mode
         config=cfg,
     )
 

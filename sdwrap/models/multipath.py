@@ -914,7 +914,12 @@ def multipath_model(
             total = total + aux["ranking_ce"]
         return total, aux
 
-    return Model(name="multipath", init=init, apply=apply, loss=loss, graph_fn=no_graph, config=cfg)
+    return Model(
+        name="multipath", init=init, apply=apply, loss=loss, graph_fn=no_graph, config=cfg,
+        # Only the full-mixture NLL trains the weights as a density's; the other losses and the
+        # ranking head classify the mode closest to the ground truth.
+        scores_nearest_mode=cfg.loss != "mixture" or cfg.ranking_head,
+    )  # fmt: skip
 
 
 __all__ = [
