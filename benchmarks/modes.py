@@ -9,9 +9,9 @@ For every row, on `--max_scenes` scenes of the split (see the flag), two views:
           the frame of the ground-truth centreline C* for an SD row), i.e. its anchors / heads;
   output  what the benchmark scores: the Cartesian prediction, or an SD row's K-hat = 6 after
           greedy sampling over its N x K candidates with the lane scorer's prior, ranked by the
-          row's probability of a hit within 2 m (`aggregate.rank_by_hit_probability`); for an
-          SD row also "output, own ranking", the same before that ranking (a Cartesian row's
-          is its model view).
+          row's probability of a hit within 2 m (`aggregate.rank_by_hit_probability`) where
+          its scores are trained winner-takes-all; for an SD row also "output, own ranking",
+          the same before that ranking (a Cartesian row's is its model view).
 Per view: how often each mode is the min-FDE mode, the mean endpoint-error rank of the most
 probable mode (0 = best, random = 2.5 for six modes), the mean correlation between a mode's
 probability and its path length, the mean sorted probabilities, and each mode's endpoint mean

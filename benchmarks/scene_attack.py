@@ -84,6 +84,10 @@ flags.DEFINE_enum(
     "mode (`aggregate.rank_by_hit_probability`) where its scores are trained winner-takes-all "
     "(a mixture NLL's weights keep their order), or model, every row's own mode probabilities",
 )  # fmt: skip
+RANKING_HEADERS = {
+    "hit_probability": "the chance of a hit where the scores are winner-takes-all",
+    "model": "each model's own probabilities",
+}
 flags.DEFINE_bool(
     "train_missing", True, "train the lane scorer and any requested model that has no checkpoint"
 )
@@ -157,7 +161,7 @@ def _write(results, names, seconds, pending, mix, out: Path) -> None:
     header = (
         f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s of evaluation "
         f"({jax.device_count()} {jax.default_backend()} device(s)); learned rows: "
-        f"{FLAGS.config} budget, modes ranked by {FLAGS.ranking.replace('_', ' ')}; lane prior: "
+        f"{FLAGS.config} budget, modes ranked by {RANKING_HEADERS[FLAGS.ranking]}; lane prior: "
         f"{'trained lane scorer' if results.lane_prior else 'none (uniform)'}; attacks: "
         f"{results.convention} convention. "
         f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
