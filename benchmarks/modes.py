@@ -10,8 +10,8 @@ For every row, on `--max_scenes` scenes of the split (see the flag), two views:
   output  what the benchmark scores: the Cartesian prediction, or an SD row's K-hat = 6 after
           greedy sampling over its N x K candidates with the lane scorer's prior, ranked by the
           row's probability of a hit within 2 m (`aggregate.rank_by_hit_probability`) where
-          its scores are trained winner-takes-all; for an SD row also "output, own ranking",
-          the same before that ranking (a Cartesian row's is its model view).
+          its scores are trained winner-takes-all; for such an SD row also "output, own
+          ranking", the same before that ranking (a Cartesian row's is its model view).
 Per view: how often each mode is the min-FDE mode, the mean endpoint-error rank of the most
 probable mode (0 = best, random = 2.5 for six modes), the mean correlation between a mode's
 probability and its path length, the mean sorted probabilities, and each mode's endpoint mean
@@ -187,14 +187,18 @@ def main(argv):
         except FileNotFoundError as error:
             skipped.append(f"{name}: {error}")
             continue
-        steps = {"output": _output_view(entry, prior)}
-        if r is not None:
-            own = _output_view(r.entry("model"), prior)
+        steps = {}
+        if r is not None and r.frame == "sd":
+            steps["model"] = _model_view(r)
+        if r is not None and entry.ranking is not None:
             # A Cartesian row's own modes, in its own order, are its output before the ranking.
-            steps = (
-                {"model": _model_view(r), OWN_RANKING: own} if r.frame == "sd" else {"model": own}
-            ) | steps
+            own = OWN_RANKING if r.frame == "sd" else "model"
+            steps[own] = _output_view(r.entry("model"), prior)
+        steps["output"] = _output_view(entry, prior)
         views = _collect(steps, entry, reader, scenes, FLAGS.skip_scenes)
+        if r is not None and "model" not in views:
+            # A Cartesian row kept in its own order: its model view is its output, run once.
+            views = {"model": views["output"], **views}
         for view, values in views.items():
             s = summarise_modes(values)
             records.append({"model": entry.name, "view": view, **jax.tree.map(

@@ -75,9 +75,6 @@ def _family(name: str) -> str:
     return name.split("_")[0] if name != "lane_scorer" else name
 
 
-# The `reproduce` budget: the `small` models trained for up to an hour each on 2 CPU cores, for
-# the benchmark's learned rows (`--config=reproduce`); the lr drops as in the small budget, at
-# about three quarters of the run.
 def _times_the_epochs(config: TrainConfig, factor: int) -> TrainConfig:
     """`config` trained `factor` times as many epochs, its lr drops at the same fractions."""
     return dataclasses.replace(
@@ -90,6 +87,11 @@ def _times_the_epochs(config: TrainConfig, factor: int) -> TrainConfig:
 _MPP_REPRODUCE = dataclasses.replace(
     TRAIN_CONFIGS["mpp"], epochs=32, lr_boundaries=(24, 28), lr_factors=(0.3, 0.03)
 )
+
+
+# The `reproduce` budget: the `small` models trained for up to an hour each on 2 CPU cores, for
+# the benchmark's learned rows (`--config=reproduce`); the lr drops as in the small budget, at
+# about three quarters of the run.
 REPRODUCE_TRAIN_CONFIGS = {
     "lane_scorer": TRAIN_CONFIGS["lane_scorer"],
     # A second drop, x0.01 from epoch 9 (as MultiPath++'s below; 2026-12-23, 500 val scenes,
