@@ -8,10 +8,11 @@ For every row, on `--max_scenes` scenes of the split (see the flag), two views:
   model   the predictor's own K modes in its training frame (the TV frame for a Cartesian row,
           the frame of the ground-truth centreline C* for an SD row), i.e. its anchors / heads;
   output  what the benchmark scores: the Cartesian prediction, or an SD row's K-hat = 6 after
-          greedy sampling over its N x K candidates with the lane scorer's prior, ranked by the
-          row's probability of a hit within 2 m (`aggregate.rank_by_hit_probability`) where
-          its scores are trained winner-takes-all; for such an SD row also "output, own
-          ranking", the same before that ranking (a Cartesian row's is its model view).
+          greedy sampling over its N x K candidates with the lane scorer's prior, ranked by
+          `--ranking` (as in `benchmarks/scene_attack.py`: by default by the endpoint error
+          each mode would have under the row's own mixture, `aggregate.rank_by_expected_error`);
+          for a ranked SD row also "output, own ranking", the same before that ranking (a
+          Cartesian row's is its model view).
 Per view: how often each mode is the min-FDE mode, the mean endpoint-error rank of the most
 probable mode (0 = best, random = 2.5 for six modes), the mean correlation between a mode's
 probability and its path length, the mean sorted probabilities, and each mode's endpoint mean
@@ -78,6 +79,10 @@ flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
 flags.DEFINE_enum(
     "config", "small", [c for c in zoo.CONFIGS if c != "paper"],
     "the learned rows' budget: small (<runs>/<name>) or reproduce (<runs>/reproduce/<name>)",
+)  # fmt: skip
+flags.DEFINE_enum(
+    "ranking", zoo.DEFAULT_RANKING, list(zoo.RANKINGS),
+    "how a learned row's output modes are ranked (`zoo.RANKINGS`, as in scene_attack.py)",
 )  # fmt: skip
 flags.DEFINE_string("output_dir", "results/modes", "modes.md and modes.json")
 
@@ -183,7 +188,9 @@ def main(argv):
                 if name in zoo.PREDICTORS
                 else None
             )
-            entry = r.entry() if r else zoo.entry(name, reader, FLAGS.runs, FLAGS.config)
+            entry = (
+                r.entry(FLAGS.ranking) if r else zoo.entry(name, reader, FLAGS.runs, FLAGS.config)
+            )
         except FileNotFoundError as error:
             skipped.append(f"{name}: {error}")
             continue

@@ -13,8 +13,8 @@ evaluated first and each trained row as soon as it is trained, the tables and fi
 each time.
 LaneGCN rows apply the temperature fitted for that checkpoint (`runs/<name>/calibration.json`,
 `sdwrap.calibration`); a trained run without one is resumed to fit it. A learned row's output
-modes are ranked by its own probability of a hit within 2 m where its scores are trained
-winner-takes-all (`--ranking`; the README's ranking section).
+modes are ranked by the endpoint error each would have under the row's own mixture
+(`--ranking`; the README's ranking section).
 
 Table I: original scenes, minADE / minFDE / ORP / MR1 / MIED, for K-hat = 6 (Cartesian models
 and the SD models with greedy sampling, GS) and K-hat = N * 6 (SD, every candidate). Table II:
@@ -80,11 +80,14 @@ flags.DEFINE_enum(
 flags.DEFINE_enum(
     "ranking", zoo.DEFAULT_RANKING, list(zoo.RANKINGS),
     "how a learned row's output modes are ranked (MR1, SOR and HOR take its top one; ORP "
-    "weighs by it): hit_probability, the row's own probability of ending within 2 m of each "
-    "mode (`aggregate.rank_by_hit_probability`) where its scores are trained winner-takes-all "
-    "(a mixture NLL's weights keep their order), or model, every row's own mode probabilities",
+    "weighs by it): expected_error, least first the endpoint error each mode would have under "
+    "the row's own mixture (`aggregate.rank_by_expected_error`); hit_probability, the row's own "
+    "probability of ending within 2 m of each mode (`aggregate.rank_by_hit_probability`) where "
+    "its scores are trained winner-takes-all (a mixture NLL's weights keep their order); or "
+    "model, every row's own mode probabilities",
 )  # fmt: skip
 RANKING_HEADERS = {
+    "expected_error": "the endpoint error expected under each model's own mixture",
     "hit_probability": "the chance of a hit where the scores are winner-takes-all",
     "model": "each model's own probabilities",
 }

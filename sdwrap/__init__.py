@@ -16,6 +16,7 @@ from sdwrap.aggregate import greedy_sampling as greedy_sampling
 from sdwrap.aggregate import lane_scoring as lane_scoring
 from sdwrap.aggregate import marginal_probabilities as marginal_probabilities
 from sdwrap.aggregate import privileged as privileged
+from sdwrap.aggregate import rank_by_expected_error as rank_by_expected_error
 from sdwrap.aggregate import rank_by_hit_probability as rank_by_hit_probability
 from sdwrap.aggregate import uniform_prior as uniform_prior
 from sdwrap.aggregate import uniform_prior_all as uniform_prior_all
@@ -109,6 +110,7 @@ __all__ = (
     "lane_scoring",
     "marginal_probabilities",
     "privileged",
+    "rank_by_expected_error",
     "rank_by_hit_probability",
     "uniform_prior",
     "uniform_prior_all",

@@ -64,6 +64,7 @@ __all__ = [
     "lane_scoring",
     "marginal_probabilities",
     "privileged",
+    "rank_by_expected_error",
     "rank_by_hit_probability",
     "uniform_prior",
     "uniform_prior_all",
@@ -462,6 +463,35 @@ def rank_by_hit_probability(
     # Stable: equal hit probabilities keep the predictor's order; masked modes sort last.
     order = jnp.argsort(jnp.where(mask, -hit, jnp.inf), stable=True)
     return _prediction(prediction.trajectories[order], hit[order], mask[order])
+
+
+def rank_by_expected_error(prediction: Prediction) -> Prediction:
+    """The same modes ranked by the endpoint error each would have under the predictor's own
+    mixture, least first; the predictor's probability values, largest first, go with that
+    order; masked modes last, with probability 0.
+
+    Taking the mixture as point masses at the valid modes' endpoints e_j with probabilities
+    p_j, mode k's expected endpoint error is sum_j p_j |e_j - e_k|, and the mode that
+    minimises it (the weighted medoid) is the Bayes choice of a single mode for FDE: where the
+    modes are speed profiles a few metres apart along one path it is the middle one, where
+    the most probable may be an outlier at either end. It has no parameter, and only orders
+    the modes: minADE, minFDE and MIED are unchanged, and the probability values are the
+    predictor's own, so ORP changes only by which mode carries which of them. Unlike
+    `rank_by_hit_probability` it does not depend on the scores being winner-takes-all (its
+    effect on the learned rows, on val and on held-out val scenes: the README's ranking
+    section).
+
+    Pure and jittable; vmap over scenes for a batch. Probabilities need not be normalised.
+    """
+    mask = jnp.asarray(prediction.mode_mask).astype(bool)
+    p = renormalise_probabilities(prediction.probabilities, mask)  # 0 at masked modes
+    end = jnp.where(mask[:, None], prediction.trajectories[:, -1], 0.0)  # masked: any, NaN too
+    error = jnp.sum(p[None] * jnp.linalg.norm(end[:, None] - end[None], axis=-1), axis=-1)
+    # Stable: equal expected errors keep the predictor's order; masked modes sort last.
+    order = jnp.argsort(jnp.where(mask, error, jnp.inf), stable=True)
+    # Masked modes' p is 0, so the descending values put them last as well.
+    values = -jnp.sort(-p)
+    return _prediction(prediction.trajectories[order], values, mask[order])
 
 
 # ----------------------------------------------------------------------------------------------

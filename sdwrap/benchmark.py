@@ -71,7 +71,7 @@ class Entry:
     transform so that the wrapper transforms only that (CA's `baselines.tv_view`); the metrics
     always see the whole scene;
     ranking: applied to every prediction the entry outputs (a wrapped entry's after each
-    aggregation), e.g. `aggregate.rank_by_hit_probability`; None keeps the model's own."""
+    aggregation), e.g. `aggregate.rank_by_expected_error`; None keeps the model's own."""
 
     name: str
     predict: Callable[[Scene, Any], Prediction]

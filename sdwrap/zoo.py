@@ -374,14 +374,20 @@ def train_named_in_subprocess(
         )
 
 
-# How a learned row's output modes are ranked (`Entry.ranking`): by the predictor's own
-# probability of a hit within MR1's 2 m (`aggregate.rank_by_hit_probability`, the default) where
-# its scores are trained winner-takes-all (`Model.scores_nearest_mode`: LaneGCN, and MultiPath++
-# but for the mixture NLL, whose weights are a density's and stay as they are), or by its own
-# mode probabilities throughout, as the paper's rows are. Measured on 500 and on 1,000 held-out
-# val scenes in the README's ranking section.
-RANKINGS = {"hit_probability": aggregate.rank_by_hit_probability, "model": None}
-DEFAULT_RANKING = "hit_probability"
+# How a learned row's output modes are ranked (`Entry.ranking`): by the endpoint error each mode
+# would have under the row's own mixture (`aggregate.rank_by_expected_error`, the default); by
+# its own probability of a hit within MR1's 2 m (`aggregate.rank_by_hit_probability`) where its
+# scores are trained winner-takes-all (`Model.scores_nearest_mode`: LaneGCN, and MultiPath++ but
+# for the mixture NLL, whose weights are a density's and keep their order under this one); or
+# by its own mode probabilities throughout, as the paper's rows are. Measured on 500 and on
+# 1,000 held-out val scenes in the README's ranking section.
+RANKINGS = {
+    "expected_error": aggregate.rank_by_expected_error,
+    "hit_probability": aggregate.rank_by_hit_probability,
+    "model": None,
+}
+DEFAULT_RANKING = "expected_error"
+_WINNER_TAKES_ALL_ONLY = frozenset({"hit_probability"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -397,11 +403,13 @@ class Restored:
     history: str
 
     def entry(self, ranking: str = DEFAULT_RANKING) -> Entry:
-        """Its benchmark `Entry`, its output modes ranked by `RANKINGS[ranking]` if its scores
-        are trained winner-takes-all (`Model.scores_nearest_mode`), else by its own."""
+        """Its benchmark `Entry`, its output modes ranked by `RANKINGS[ranking]`, or by its own
+        where that ranking needs winner-takes-all scores (`Model.scores_nearest_mode`) and its
+        are not."""
+        applies = ranking not in _WINNER_TAKES_ALL_ONLY or self.net.scores_nearest_mode
         return Entry(
             display_name(self.name), self.predict, self.frame == "sd", self.net.graph_fn,
-            ranking=RANKINGS[ranking] if self.net.scores_nearest_mode else None,
+            ranking=RANKINGS[ranking] if applies else None,
         )  # fmt: skip
 
     def predict(self, scene, graph):

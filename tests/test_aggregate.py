@@ -1,7 +1,7 @@
 """Tests of sdwrap.aggregate: masks, NMS spacing (hypothesis, against a plain Python greedy
 oracle), normalisation, the UP / LS / privileged identities, k-means on separated clusters,
-the Ward ranking, the GS shortfall rule, the ranking by hit probability (against an
-oracle, frame-free), and jit + vmap over a batch with 0..N_max valid
+the Ward ranking, the GS shortfall rule, the rankings by hit probability and by expected
+endpoint error (against oracles, frame-free), and jit + vmap over a batch with 0..N_max valid
 centrelines. Every variant is called jitted."""
 
 from __future__ import annotations
@@ -438,3 +438,67 @@ def test_hit_probability_is_the_mass_within_the_radius_and_ignores_the_frame(
     c, s = np.cos(angle), np.sin(angle)
     moved = _prediction_ending_at(ends @ np.float32([[c, s], [-s, c]]) + 7.0, p, mask)
     np.testing.assert_allclose(rank_by_hit(moved, radius_m=radius).probabilities, got, atol=1e-5)
+
+
+rank_by_error = jax.jit(ag.rank_by_expected_error)
+
+
+def test_expected_error_puts_the_middle_of_a_spread_above_a_more_probable_end():
+    """Three speed profiles along one path ending 4 m apart, the two ends more probable: the
+    middle one's expected endpoint error (2.8 m against 4.0 m) puts it first, with the largest
+    of the model's own probability values, so a future ending near it is a hit where the
+    model's own top mode (the first end) missed. A masked NaN mode of large probability counts
+    nowhere and stays last."""
+    ends = [[20.0, 0.0], [24.0, 0.0], [28.0, 0.0], [24.5, 0.0]]
+    pred = _prediction_ending_at(ends, [0.35, 0.3, 0.35, 5.0], [True, True, True, False])
+    out = rank_by_error(pred)
+    np.testing.assert_allclose(out.trajectories[:3, -1, 0], [24.0, 20.0, 28.0])
+    np.testing.assert_allclose(out.probabilities, [0.35, 0.35, 0.3, 0.0], 1e-6)
+    assert list(np.asarray(out.mode_mask)) == [True, True, True, False]
+    assert np.isfinite(np.asarray(out.trajectories)).all()
+    gt = np.linspace(0.0, 1.0, TF, dtype=np.float32)[:, None] * np.float32([24.5, 0.0])
+    miss = jax.jit(metrics.miss_rate_top1)
+    valid = np.ones(TF, bool)
+    assert float(miss(pred.trajectories, pred.probabilities, gt, valid, pred.mode_mask)) == 1.0
+    assert float(miss(out.trajectories, out.probabilities, gt, valid, out.mode_mask)) == 0.0
+
+
+def _expected_error_oracle(ends, p, mask):
+    p = np.where(mask, p, 0.0) / p[mask].sum()
+    dist = np.linalg.norm(ends[:, None].astype(np.float64) - ends[None], axis=-1)
+    return (p[None] * dist).sum(-1)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    ends=hnp.arrays(np.float32, (K, 2), elements=st.sampled_from([-3.0, 0.0, 1.5, 2.0, 4.0])),
+    p=hnp.arrays(np.float32, K, elements=st.sampled_from([0.125, 0.25, 0.5, 1.0])),
+    mask=hnp.arrays(bool, K).filter(np.any),
+    angle=st.floats(-np.pi, np.pi),
+)
+def test_expected_error_orders_the_modes_and_keeps_the_probability_values(ends, p, mask, angle):
+    """Against a plain oracle: the valid modes come first, in non-decreasing expected endpoint
+    error under the renormalised valid probabilities, carrying those probability values
+    largest first; no trajectory is lost; a rigid motion of the whole prediction leaves the
+    errors in order and the values as they were."""
+    own = np.where(mask, p, 0.0) / p[mask].sum()
+    out = rank_by_error(_prediction_ending_at(ends, p, mask))
+    got = np.asarray(out.probabilities)
+    np.testing.assert_allclose(got, np.sort(own)[::-1], atol=1e-6)
+    assert list(np.asarray(out.mode_mask)) == sorted(mask, reverse=True)
+    n = int(mask.sum())
+    kept = np.asarray(out.trajectories)[:n, -1]
+    assert sorted(map(tuple, kept)) == sorted(map(tuple, ends[mask]))
+    error = _expected_error_oracle(ends, p, mask)
+    by_end = {tuple(e): error[k] for k, e in enumerate(ends) if mask[k]}
+    assert np.all(np.diff([by_end[tuple(e)] for e in kept]) >= -1e-5)
+    c, s = np.cos(angle), np.sin(angle)
+    moved = rank_by_error(
+        _prediction_ending_at(ends @ np.float32([[c, s], [-s, c]]) + 7.0, p, mask)
+    )
+    np.testing.assert_allclose(moved.probabilities, got, atol=1e-6)
+    back = (np.asarray(moved.trajectories)[:n, -1] - 7.0) @ np.float32([[c, -s], [s, c]])
+    errors_back = [
+        np.sum(own * np.linalg.norm(ends - e, axis=-1) * mask) for e in back.astype(np.float64)
+    ]
+    np.testing.assert_allclose(errors_back, [by_end[tuple(e)] for e in kept], atol=1e-4)

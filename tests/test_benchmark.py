@@ -116,19 +116,24 @@ def test_an_entrys_ranking_ranks_every_output_it_gives(smooth_turn_results):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_learned_rows_rank_by_hit_probability_where_their_scores_pick_the_nearest_mode():
-    """LaneGCN, and MultiPath++ but for its mixture NLL (a density's weights keep their order:
-    MultiPath++-SD at the reproduce budget); `--ranking=model` keeps every row's own."""
+def test_learned_rows_rank_by_expected_error_and_by_hit_probability_where_scores_allow():
+    """By default every learned row ranks by the expected endpoint error; by the chance of a
+    hit only LaneGCN and MultiPath++ but for its mixture NLL (a density's weights keep their
+    order: MultiPath++-SD at the reproduce budget); `--ranking=model` keeps every row's own."""
 
     def ranking(net, option=zoo.DEFAULT_RANKING):
         return zoo.Restored("lanegcn", net, None, 1.0, "cartesian", "full").entry(option).ranking
 
-    hit = aggregate.rank_by_hit_probability
-    assert ranking(zoo.model("lanegcn", "reproduce")) is hit
-    assert ranking(zoo.model("mpp", "reproduce")) is hit  # winner-takes-all
-    assert ranking(zoo.model("mpp", "reproduce", "sd")) is None  # mixture NLL
+    error, hit = aggregate.rank_by_expected_error, aggregate.rank_by_hit_probability
+    mixture = zoo.model("mpp", "reproduce", "sd")
+    assert zoo.DEFAULT_RANKING == "expected_error"
+    assert ranking(zoo.model("lanegcn", "reproduce")) is error
+    assert ranking(mixture) is error
+    assert ranking(zoo.model("lanegcn", "reproduce"), "hit_probability") is hit
+    assert ranking(zoo.model("mpp", "reproduce"), "hit_probability") is hit  # winner-takes-all
+    assert ranking(mixture, "hit_probability") is None
     with_head = dataclasses.replace(multipath.CONFIGS["small"], ranking_head=True)
-    assert ranking(multipath.multipath_model(with_head)) is hit
+    assert ranking(multipath.multipath_model(with_head), "hit_probability") is hit
     assert ranking(zoo.model("lanegcn", "reproduce"), "model") is None
     assert zoo.entry("ca", None).ranking is None and zoo.entry("ca_sd", None).ranking is None
     with pytest.raises(ValueError, match="unknown ranking 'best'"):

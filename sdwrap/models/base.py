@@ -58,8 +58,8 @@ class Model:
     scores_nearest_mode: its probabilities are trained as the chance that a mode is the one
       nearest the ground truth (winner-takes-all scores: LaneGCN's hinge, MultiPath++'s
       winner-takes-all or classifier losses), not as a mixture density's weights; the
-      benchmark ranks such a model's output by the chance of a hit
-      (`sdwrap.aggregate.rank_by_hit_probability`).
+      benchmark can rank such a model's output by the chance of a hit
+      (`sdwrap.aggregate.rank_by_hit_probability`, `--ranking=hit_probability`).
     config: the settings it was built from (a dataclass, or None): recorded with every
       checkpoint, so that a checkpoint is never restored into a model built differently with
       the same parameter shapes (another output frame or loss, say).
