@@ -386,6 +386,18 @@ def _prediction_ending_at(ends, p, mask, garbage=np.nan):
 rank_by_hit = jax.jit(ag.rank_by_hit_probability, static_argnames="radius_m")
 
 
+def _assert_a_miss_becomes_a_hit(pred, out, gt_end_x):
+    """Three valid modes then a masked one stay so, finite; a straight future ending at
+    (gt_end_x, 0) is an MR1 miss for `pred`'s top mode and a hit for `out`'s."""
+    assert list(np.asarray(out.mode_mask)) == [True, True, True, False]
+    assert np.isfinite(np.asarray(out.trajectories)).all()
+    gt = np.linspace(0.0, 1.0, TF, dtype=np.float32)[:, None] * np.float32([gt_end_x, 0.0])
+    miss = jax.jit(metrics.miss_rate_top1)
+    valid = np.ones(TF, bool)
+    assert float(miss(pred.trajectories, pred.probabilities, gt, valid, pred.mode_mask)) == 1.0
+    assert float(miss(out.trajectories, out.probabilities, gt, valid, out.mode_mask)) == 0.0
+
+
 def test_hit_probability_puts_backed_modes_above_a_lone_more_probable_one():
     """Two modes 1 m apart (0.3 each) against a lone one (0.4): the pair's 0.6 within 2 m wins,
     so a future ending at the pair is a hit where the model's own top mode missed. A masked
@@ -395,13 +407,7 @@ def test_hit_probability_puts_backed_modes_above_a_lone_more_probable_one():
     out = rank_by_hit(pred)
     np.testing.assert_allclose(out.probabilities, [0.6 / 1.6, 0.6 / 1.6, 0.4 / 1.6, 0.0], 1e-6)
     np.testing.assert_allclose(out.trajectories[:3, -1, 0], [30.0, 31.0, 10.0])
-    assert list(np.asarray(out.mode_mask)) == [True, True, True, False]
-    assert np.isfinite(np.asarray(out.trajectories)).all()
-    gt = np.linspace(0.0, 1.0, TF, dtype=np.float32)[:, None] * np.float32([30.5, 0.0])
-    miss = jax.jit(metrics.miss_rate_top1)
-    valid = np.ones(TF, bool)
-    assert float(miss(pred.trajectories, pred.probabilities, gt, valid, pred.mode_mask)) == 1.0
-    assert float(miss(out.trajectories, out.probabilities, gt, valid, out.mode_mask)) == 0.0
+    _assert_a_miss_becomes_a_hit(pred, out, gt_end_x=30.5)
 
 
 def _hit_oracle(ends, p, mask, radius):
@@ -454,13 +460,7 @@ def test_expected_error_puts_the_middle_of_a_spread_above_a_more_probable_end():
     out = rank_by_error(pred)
     np.testing.assert_allclose(out.trajectories[:3, -1, 0], [24.0, 20.0, 28.0])
     np.testing.assert_allclose(out.probabilities, [0.35, 0.35, 0.3, 0.0], 1e-6)
-    assert list(np.asarray(out.mode_mask)) == [True, True, True, False]
-    assert np.isfinite(np.asarray(out.trajectories)).all()
-    gt = np.linspace(0.0, 1.0, TF, dtype=np.float32)[:, None] * np.float32([24.5, 0.0])
-    miss = jax.jit(metrics.miss_rate_top1)
-    valid = np.ones(TF, bool)
-    assert float(miss(pred.trajectories, pred.probabilities, gt, valid, pred.mode_mask)) == 1.0
-    assert float(miss(out.trajectories, out.probabilities, gt, valid, out.mode_mask)) == 0.0
+    _assert_a_miss_becomes_a_hit(pred, out, gt_end_x=24.5)
 
 
 def _expected_error_oracle(ends, p, mask):
