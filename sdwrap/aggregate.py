@@ -430,7 +430,24 @@ def clustering(
 
 
 # ----------------------------------------------------------------------------------------------
-# Ranking the output modes: by the probability of a hit.
+# Ranking the output modes: by the probability of a hit, or by the expected endpoint error.
+
+
+def _endpoint_mixture(prediction: Prediction) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The predictor's mixture as point masses at its modes' endpoints: the valid-mode mask
+    (K,), the probabilities renormalised over the valid modes (K,; 0 at masked ones) and the
+    (K, K) distances between the endpoints."""
+    mask = jnp.asarray(prediction.mode_mask).astype(bool)
+    p = renormalise_probabilities(prediction.probabilities, mask)
+    # Masked modes' trajectories may hold anything, NaN included.
+    end = jnp.where(mask[:, None], prediction.trajectories[:, -1], 0.0)
+    return mask, p, jnp.linalg.norm(end[:, None] - end[None], axis=-1)
+
+
+def _least_first(cost: jax.Array, mask: jax.Array) -> jax.Array:
+    """The mode order by `cost`, least first; stable, so equal costs keep the predictor's
+    order; masked modes last."""
+    return jnp.argsort(jnp.where(mask, cost, jnp.inf), stable=True)
 
 
 def rank_by_hit_probability(
@@ -454,14 +471,9 @@ def rank_by_hit_probability(
 
     Pure and jittable; vmap over scenes for a batch. Probabilities need not be normalised.
     """
-    mask = jnp.asarray(prediction.mode_mask).astype(bool)
-    p = renormalise_probabilities(prediction.probabilities, mask)  # 0 at masked modes
-    # Masked modes' trajectories may hold anything, NaN included.
-    end = jnp.where(mask[:, None], prediction.trajectories[:, -1], 0.0)
-    near = jnp.linalg.norm(end[:, None] - end[None], axis=-1) <= radius_m
-    hit = jnp.where(mask, jnp.sum(jnp.where(near, p[None], 0.0), axis=-1), 0.0)
-    # Stable: equal hit probabilities keep the predictor's order; masked modes sort last.
-    order = jnp.argsort(jnp.where(mask, -hit, jnp.inf), stable=True)
+    mask, p, dist = _endpoint_mixture(prediction)
+    hit = jnp.where(mask, jnp.sum(jnp.where(dist <= radius_m, p[None], 0.0), axis=-1), 0.0)
+    order = _least_first(-hit, mask)
     return _prediction(prediction.trajectories[order], hit[order], mask[order])
 
 
@@ -483,12 +495,8 @@ def rank_by_expected_error(prediction: Prediction) -> Prediction:
 
     Pure and jittable; vmap over scenes for a batch. Probabilities need not be normalised.
     """
-    mask = jnp.asarray(prediction.mode_mask).astype(bool)
-    p = renormalise_probabilities(prediction.probabilities, mask)  # 0 at masked modes
-    end = jnp.where(mask[:, None], prediction.trajectories[:, -1], 0.0)  # masked: any, NaN too
-    error = jnp.sum(p[None] * jnp.linalg.norm(end[:, None] - end[None], axis=-1), axis=-1)
-    # Stable: equal expected errors keep the predictor's order; masked modes sort last.
-    order = jnp.argsort(jnp.where(mask, error, jnp.inf), stable=True)
+    mask, p, dist = _endpoint_mixture(prediction)
+    order = _least_first(jnp.sum(p[None] * dist, axis=-1), mask)
     # Masked modes' p is 0, so the descending values put them last as well.
     values = -jnp.sort(-p)
     return _prediction(prediction.trajectories[order], values, mask[order])
