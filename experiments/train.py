@@ -50,7 +50,8 @@ flags.DEFINE_string(
     "data",
     "sumo:",
     "data source, SOURCE:PATH: sumo: (the embedded default, simulated into cached shards on "
-    f"first use; no PATH), av2:DIR (e.g. av2:{_SHARED_AV2}), commonroad:DIR, ...; the "
+    "first use; sumo:city its preset at city speeds with standing TVs), av2:DIR (e.g. "
+    f"av2:{_SHARED_AV2}), commonroad:DIR, ...; the "
     "sources: " + sources.describe_sources(),
 )
 flags.DEFINE_string(

@@ -320,3 +320,47 @@ def test_the_baselines_on_the_cached_records_score_as_on_the_scenarios(scenarios
         assert got.keys() == want.keys() and want["num_scenes"] == TINY.num_val
         for key in want:
             np.testing.assert_allclose(got[key], want[key], rtol=1e-6, err_msg=key)
+
+
+def test_a_preset_is_named_by_the_data_path_and_keys_its_own_cache(tmp_path, monkeypatch):
+    """`--data=sumo:city` reads the city preset; its shards live under a key of their own that
+    does not depend on the working directory; an unknown preset names the known ones."""
+    from sdwrap.training.data import shard_directory, source_options
+
+    assert source_options("sumo", "val", "city") == {"split": "val", "preset": "city"}
+    assert source_options("sumo", "val", "") == {"split": "val"}
+    assert sources.path_options("sumo", "city") == {"preset": "city"}  # the CLI's --path
+    assert sources.path_options("av2", "city") == {}
+    assert sumo._config_and_split({"split": "val", "preset": "city"}) == (sumo.CITY, "val")
+    city = shard_directory("sumo:city", "val")
+    assert city != shard_directory("sumo:", "val")
+    monkeypatch.chdir(tmp_path)
+    assert shard_directory("sumo:city", "val") == city
+    with pytest.raises(ValueError, match="'city'"):
+        sumo.split_size({"split": "val", "preset": "moon"})
+
+
+def test_the_city_preset_takes_standing_tvs_and_drives_slower(scenarios):
+    """The tiny config's networks simulated at city speeds and traffic: TVs whose future path is
+    under 2 m are the selection's "stationary" category (none in the default, which keeps
+    TVs that move 5 m), and the TVs travel less over their future."""
+    city_fields = {
+        f: getattr(sumo.CITY, f)
+        for f in (
+            "speed_factor", "traffic_per_lane_range", "min_tv_path_m", "stationary_max_path_m",
+            "target_mix",
+        )
+    }  # fmt: skip
+    city = dataclasses.replace(TINY, num_val=0, num_test=0, **city_fields)
+    slow = list(sumo.iter_split("train", city))
+    assert len(slow) == city.num_train
+
+    def future_m(s):
+        return np.linalg.norm(s.tracks_xy[0, -1] - s.tracks_xy[0, TH - 1])
+
+    standing = [s for s in slow if s.labels["selection_category"] == "stationary"]
+    assert standing
+    assert all(future_m(s) < city.stationary_max_path_m + 1.0 for s in standing)  # + noise
+    assert not [s for s in scenarios["train"] if s.labels["selection_category"] == "stationary"]
+    default_m = np.mean([future_m(s) for s in scenarios["train"]])
+    assert np.mean([future_m(s) for s in slow]) < 0.8 * default_m

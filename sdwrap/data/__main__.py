@@ -9,7 +9,7 @@
 The SUMO dataset needs no --path: `python -m sdwrap.data --source=sumo --option=split=val
 --output=OUT` simulates the networks of its val split in the workers and writes its
 `SumoConfig.size('val')` scenes (--option=num_val=200 and any other `SumoConfig` field change
-the config).
+the config; --path=city starts from the city preset instead of the default).
 The scene and centreline settings are the defaults of `SceneConfig` and `CentrelineConfig`;
 change them in code (`sdwrap.data.shards.preprocess`). Shards, manifest and summary format:
 `sdwrap.data.shards`. --runner=beam runs the same preprocessing as an Apache Beam pipeline
@@ -69,6 +69,7 @@ def main(argv) -> None:
 
 
 def _preprocess(options: dict) -> dict:
+    options = sources.path_options(FLAGS.source, FLAGS.path or "") | options
     common = {
         "options": options,
         "max_scenarios": FLAGS.max_scenarios,

@@ -34,6 +34,8 @@ class Source:
     cache_key: options -> what a generated source's scenes depend on besides its units (the
       generator's config and version), for the key of the shard cache; None: nothing.
     needs_path: False for a source that reads no files (sumo).
+    path_option: the reader option a PATH sets for such a source (sumo: its preset), None for
+      a source whose PATH is where its files are.
     """
 
     name: str
@@ -45,6 +47,7 @@ class Source:
     split_size: Callable[[Mapping[str, Any]], int] | None = None
     cache_key: Callable[[Mapping[str, Any]], Any] | None = None
     needs_path: bool = True
+    path_option: str | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -226,13 +229,14 @@ SOURCES: dict[str, Source] = {
         ),
         Source(
             "sumo",
-            "SUMO-simulated default dataset (no path; simulated on first use)",
+            "SUMO-simulated default dataset (simulated on first use; no path, or a preset: city)",
             _sumo("network_units"),
             _lazy_load("sumo"),
             unit_hint="a simulated network, <split>/<index>; is the split empty?",
             split_size=_sumo("split_size"),
             cache_key=_sumo("cache_key"),
             needs_path=False,
+            path_option="preset",
         ),
         Source(
             "commonroad",

@@ -112,6 +112,13 @@ def check_available(source: str) -> None:
     import_reader(_get(source).name)
 
 
+def path_options(source: str, path: str) -> dict[str, str]:
+    """The reader options a PATH sets: {'preset': path} for sumo (`Source.path_option`), none
+    for a source that reads its files from PATH."""
+    option = _get(source).path_option
+    return {option: path} if option and path else {}
+
+
 def list_units(source: str, path: str, **options) -> list[str]:
     """The work units of `path` for `source`, in a fixed (sorted) order."""
     src = _get(source)

@@ -31,7 +31,9 @@ What is generated, and how:
        the straight line along the current heading (a bent street, an S-bend, a kinked junction);
      lane_change: changes lane within an edge;
      junction_straight: passes an intersection without turning;
-     straight: everything else.
+     straight: everything else;
+     stationary (only where `stationary_max_path_m` > 0, as in the "city" preset): a future
+       path shorter than that, whatever its shape.
    Each network contributes up to `scenarios_per_network` TVs drawn towards `target_mix`
    (at most `max_scenarios_per_vehicle` per vehicle, their current steps
    `min_window_gap_steps` apart). The agents of a scenario are the TV (index 0) and every
@@ -121,11 +123,15 @@ class SumoConfig:
     network_kinds, network_weights: the kinds drawn per network and their probabilities;
     warmup_s, sim_duration_s: simulated time before and during which TVs are taken;
     traffic_per_lane_range: departures per second per entry lane, drawn per network;
+    speed_factor: SUMO's per-vehicle factor on the speed limit, (mean, deviation, low, high)
+      of its truncated normal (`normc`);
     lane_change_duration_s: SUMO's continuous lane change; lateral_resolution_m: if set, the
       sublane model instead;
     window_stride_steps: spacing of candidate current steps; agent_radius_m: agents within
       this distance of the TV's current position; min_tv_path_m: the TV's path over the 50
       steps; max_step_m: a larger step between two 0.1 s steps is a jump (teleport);
+    stationary_max_path_m: a TV whose noiseless future path is shorter is the selection's
+      "stationary" category (0: none is; then `min_tv_path_m` > 0 keeps standing TVs out);
     min_road_ahead_m: every lane sequence ahead of the TV's current position must go on for at
       least this long before the network ends (Argoverse's city maps have no edge nearby; a
       prediction running past the network's fringe would count as off-road);
@@ -137,8 +143,9 @@ class SumoConfig:
     target_mix: (category, share) the selection aims at per network. The default follows the
       real Argoverse 2 sensor windows in ../shared/data (417 windows of two logs, Pittsburgh
       and Miami, labelled by `sdwrap.data.labels.classify_tv_future`; its stationary 16% left
-      out, as SUMO TVs must move `min_tv_path_m`): 80% straight, 8% turns, 5% curves, 7% lane
-      changes, the straight share split between open road and straight through a junction.
+      out, as the default's TVs must move `min_tv_path_m`; the "city" preset keeps them): 80%
+      straight, 8% turns, 5% curves, 7% lane changes, the straight share split between open
+      road and straight through a junction.
       Generator versions up to 3 drew 30% turns and 15% curves: 58% of their TV futures ended
       3 m or more beside CA's straight line (real windows: 10%), which put CA and the Cartesian
       models off the road on original scenes far more often than on real data
@@ -155,6 +162,7 @@ class SumoConfig:
     warmup_s: float = 30.0
     sim_duration_s: float = 120.0
     traffic_per_lane_range: tuple[float, float] = (0.03, 0.1)
+    speed_factor: tuple[float, float, float, float] = (1.0, 0.1, 0.7, 1.3)
     lane_change_duration_s: float = 3.0
     lateral_resolution_m: float | None = None
     num_history: int = 20
@@ -163,6 +171,7 @@ class SumoConfig:
     agent_radius_m: float = 100.0
     min_tv_path_m: float = 5.0
     max_step_m: float = 5.0
+    stationary_max_path_m: float = 0.0
     min_road_ahead_m: float = 110.0
     max_scenarios_per_vehicle: int = 2
     min_window_gap_steps: int = 30
@@ -182,7 +191,7 @@ class SumoConfig:
 
     def __post_init__(self):
         # Lists (from JSON or flags) become tuples, so that the config stays hashable.
-        for name in ("network_kinds", "network_weights", "traffic_per_lane_range"):
+        for name in ("network_kinds", "network_weights", "traffic_per_lane_range", "speed_factor"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         object.__setattr__(self, "target_mix", tuple(tuple(p) for p in self.target_mix))
         for name in ("num_train", "num_val", "num_test"):
@@ -206,6 +215,12 @@ class SumoConfig:
             raise ValueError(
                 "SumoConfig.scenarios_per_network and window_stride_steps must be >= 1"
             )
+        mean, deviation, low, high = self.speed_factor
+        if not 0 < low <= mean <= high or deviation < 0:
+            raise ValueError(
+                "SumoConfig.speed_factor is (mean, deviation, low, high) with "
+                f"0 < low <= mean <= high and deviation >= 0, got {self.speed_factor}"
+            )
         if self.sim_duration_s * 10 < self.num_history + self.num_future:
             raise ValueError("SumoConfig.sim_duration_s is shorter than one scenario window")
 
@@ -214,6 +229,33 @@ class SumoConfig:
 
     def to_json(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+CITY = dataclasses.replace(
+    SumoConfig(),
+    speed_factor=(0.7, 0.1, 0.5, 0.95),
+    traffic_per_lane_range=(0.15, 0.4),
+    min_tv_path_m=0.0,
+    stationary_max_path_m=2.0,
+    target_mix=(
+        ("turn", 0.067),
+        ("curve", 0.042),
+        ("lane_change", 0.059),
+        ("junction_straight", 0.21),
+        ("straight", 0.462),
+        ("stationary", 0.16),
+    ),
+)
+"""The "city" preset (`--data=sumo:city`): TVs at city speeds, standing ones included. The
+default's TVs drive at 13.8 m/s on average (the first 500 val scenes, 1.2% slower than 0.5
+m/s); the real samples in ../shared/data at 6.6 (Argoverse 2 sensor windows, 16.7% standing)
+and 5.8 m/s (CommonRoad NGSIM). Here vehicles keep to 70% of the limit on average, traffic is
+two to four times denser (queues at the lights), and up to 16% of the TVs stand (the Argoverse
+2 windows' share by `sdwrap.data.labels`: under 2 m over the future), the other categories
+scaled to the rest."""
+
+PRESETS = {"": SumoConfig(), "city": CITY}
+"""The named SUMO configs: the path of `--data=sumo:<preset>` (none: the default)."""
 
 
 @functools.cache
@@ -291,12 +333,18 @@ def simulate_network(config: SumoConfig, split: str, index: int) -> ReadResult:
 
 
 def _config_and_split(options: Mapping[str, Any]) -> tuple[SumoConfig, str]:
-    fields = {k: v for k, v in options.items() if k != "split"}
+    fields = {k: v for k, v in options.items() if k not in ("split", "preset")}
     split = str(options.get("split", "train"))
     if split not in SPLITS:
         raise ValueError(f"sumo option split={split!r}; choose from {', '.join(SPLITS)}")
+    preset = str(options.get("preset", ""))
+    if preset not in PRESETS:
+        raise ValueError(
+            f"sumo preset {preset!r} (--data=sumo:{preset}): choose from "
+            f"{', '.join(repr(p) for p in PRESETS)}"
+        )
     try:
-        return SumoConfig(**fields), split
+        return dataclasses.replace(PRESETS[preset], **fields), split
     except TypeError as error:
         raise ValueError(f"sumo options {sorted(fields)}: {error}") from None
 

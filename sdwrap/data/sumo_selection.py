@@ -20,7 +20,7 @@ from sdwrap.scene import AgentType, Lane, Scenario
 if TYPE_CHECKING:
     from sdwrap.data.sumo import SumoConfig
 
-CATEGORIES = ("turn", "curve", "lane_change", "junction_straight", "straight")
+CATEGORIES = ("turn", "curve", "lane_change", "junction_straight", "straight", "stationary")
 """The selection's categories (`candidates`), from the noiseless future and SUMO's lane ids:
 what `SumoConfig.target_mix` draws towards. Not the scene-mix taxonomy of the records
 (`sdwrap.data.labels.CATEGORIES`), which every source shares."""
@@ -124,6 +124,8 @@ def candidates(tracks: Tracks, net_map: NetworkMap, config: SumoConfig):
     bends = (lateral_m >= config.straight_max_lateral_m) & ~lane_change
     category[(np.abs(turn) >= config.curve_min_rad) | bends] = CATEGORIES.index("curve")
     category[passes & (np.abs(turn) >= config.turn_min_rad)] = CATEGORIES.index("turn")
+    future_m = _window_sum(step_m, cur_v, stop_v - 1)  # the noiseless path over the future
+    category[future_m < config.stationary_max_path_m] = CATEGORIES.index("stationary")
 
     vehicle, column = np.nonzero(usable)
     found = {

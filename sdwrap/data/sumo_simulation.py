@@ -53,11 +53,13 @@ def write_routes(spec, config: SumoConfig, rng: np.random.Generator, path: Path)
             (float(t), source, by_source[source][k]) for t, k in zip(departs, sinks, strict=True)
         ]
     trips.sort()
+    mean, deviation, low, high = config.speed_factor
+    speed_factor = f"normc({mean},{deviation},{low},{high})"
     lines = ["<routes>", '  <vTypeDistribution id="mix">']
     for type_id, share, length, attributes in VEHICLE_TYPES:
         lines.append(
             f'    <vType id="{type_id}" probability="{share}" length="{length}" {attributes} '
-            'speedFactor="normc(1.0,0.1,0.7,1.3)" lcMaxSpeedLatStanding="0" '
+            f'speedFactor="{speed_factor}" lcMaxSpeedLatStanding="0" '
             'lcMaxSpeedLatFactor="0.2"/>'
         )
     lines.append("  </vTypeDistribution>")

@@ -87,10 +87,12 @@ def _split_source(source: str, path: str, split: str, split_config: SplitConfig)
     return path, chosen[split], line
 
 
-def source_options(source: str, split: str) -> dict[str, Any]:
-    """The reader options of a split: {'split': split} for a source that generates its splits
-    (sumo), else none (the split is a folder or a set of units)."""
-    return {"split": split} if sources.SOURCES[source].split_size is not None else {}
+def source_options(source: str, split: str, path: str = "") -> dict[str, Any]:
+    """The reader options of a split: for a source that generates its splits (sumo) the split
+    and the preset its path names, else none (the split is a folder or a set of units)."""
+    if sources.SOURCES[source].split_size is None:
+        return {}
+    return {"split": split} | sources.path_options(source, path)
 
 
 def shard_directory(
@@ -110,14 +112,15 @@ def shard_directory(
     generator gives a new directory."""
     source, path = parse_data(data)
     config_hash = shards.config_hash(scene_config, centreline_config, shards.MixConfig())
-    key = [source, str(Path(path).resolve()) if path else "", {"split": split}, max_scenarios]
+    src = sources.SOURCES[source]
+    where = str(Path(path).resolve()) if path and not src.path_option else path  # a preset
+    key = [source, where, {"split": split}, max_scenarios]
     if max_scenarios and sample_seed is not None:
         key.append({"sample_seed": sample_seed})
     key.append(config_hash)
-    src = sources.SOURCES[source]
     if src.cache_key is not None:
         # Without it, shards built by an older generator would be served after a change.
-        key.append(src.cache_key(source_options(source, split)))
+        key.append(src.cache_key(source_options(source, split, path)))
     elif split in splits.SPLITS:
         key.append(dataclasses.asdict(split_config))
     digest = hashlib.sha256(json.dumps(key).encode()).hexdigest()[:16]
@@ -149,7 +152,7 @@ def prepared_shards(
     """
     source, path = parse_data(data)
     read_path, units, line = _split_source(source, path, split, split_config)
-    options = source_options(source, split)
+    options = source_options(source, split, path)
     directory = shard_directory(
         data, split, scene_config=scene_config, centreline_config=centreline_config,
         max_scenarios=max_scenarios, split_config=split_config, sample_seed=sample_seed,
