@@ -160,7 +160,8 @@ def _write(results, names, seconds, pending, mix, out: Path) -> None:
         results, variants={n: results.variants[n] for n in order if n in results.variants}
     )
     source, _, _ = FLAGS.data.partition(":")
-    where = f"{source} {FLAGS.split}" if source == "sumo" else FLAGS.data
+    generated = sources.SOURCES[source].path_option is not None  # the path is a preset
+    where = f"{FLAGS.data.rstrip(':')} {FLAGS.split}" if generated else FLAGS.data
     header = (
         f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s of evaluation "
         f"({jax.device_count()} {jax.default_backend()} device(s)); learned rows: "

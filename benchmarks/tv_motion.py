@@ -1,0 +1,111 @@
+"""How the TVs of each source move, on the records the benchmark and training read.
+
+    python benchmarks/tv_motion.py [--data=sumo:,sumo:city,av2_sensor:DIR,commonroad:DIR]
+        [--split=val] [--max_scenes=500]
+
+Per source, over its first `--max_scenes` records of `--split` (a real sample without split
+folders is read whole, `--split=all` there): the TV's speed over the last second of its history
+(the distance between the positions 1 s apart, so that tracking noise does not count as speed)
+as a mean, a median and shares in speed bins, the distance from the TV's current position to its
+last valid ground-truth waypoint, and the agents and lanes a scene holds. A model trained on
+one source predicts the speeds it was trained on (the README's section on the city preset), so
+this is the first table to read before quoting a transfer.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from absl import app, flags
+
+from sdwrap import console, huge_pages
+from sdwrap.data import sources
+from sdwrap.data.loader import ShardReader
+from sdwrap.training.data import evaluation_shards
+
+_SHARED = Path(__file__).resolve().parents[2] / "shared/data"
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list(
+    "data",
+    [
+        "sumo:",
+        "sumo:city",
+        f"av2_sensor:{_SHARED / 'av2/sensor_logs'}",
+        f"commonroad:{_SHARED / 'commonroad_ngsim'}",
+    ],
+    "SOURCE:PATH of each row",
+)
+flags.DEFINE_string("split", "val", "split of a generated source (sumo); real samples: all")
+flags.DEFINE_integer("max_scenes", 500, "records per source (its first ones)")
+
+SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, np.inf)
+SECOND_STEPS = 10  # 1 s at 10 Hz
+
+
+def tv_motion(agent_xy, agent_valid, future_xy, future_valid, agent_mask, lane_mask) -> dict:
+    """Statistics of a stack of scenes (leading axis S, TV = agent 0, TV frame, 10 Hz).
+
+    agent_xy (S, A, Th, 2), agent_valid (S, A, Th), future_xy (S, A, Tf, 2), future_valid
+    (S, A, Tf), agent_mask (S, A), lane_mask (S, L). A TV without both positions of its last
+    second, or without a valid future step, is left out of the speed or the travel."""
+    tv_xy, tv_valid = np.asarray(agent_xy)[:, 0], np.asarray(agent_valid)[:, 0]
+    timed = tv_valid[:, -1] & tv_valid[:, -1 - SECOND_STEPS]
+    step = tv_xy[:, -1] - tv_xy[:, -1 - SECOND_STEPS]
+    speed = np.linalg.norm(step, axis=-1)[timed] * (10.0 / SECOND_STEPS)
+    fut_xy, fut_valid = np.asarray(future_xy)[:, 0], np.asarray(future_valid)[:, 0]
+    has_future = fut_valid.any(axis=1)
+    last = fut_valid.shape[1] - 1 - np.argmax(fut_valid[:, ::-1], axis=1)
+    end = fut_xy[np.arange(len(fut_xy)), last]
+    travel = np.linalg.norm(end - tv_xy[:, -1], axis=-1)[has_future]
+    shares = np.histogram(speed, SPEED_BINS_MPS)[0] / max(len(speed), 1) * 100
+    return {
+        "scenes": len(tv_xy),
+        "speed_mean": float(np.mean(speed)) if len(speed) else float("nan"),
+        "speed_median": float(np.median(speed)) if len(speed) else float("nan"),
+        "shares": shares,
+        "travel_mean": float(np.mean(travel)) if len(travel) else float("nan"),
+        "agents_mean": float(np.mean(np.sum(agent_mask, axis=1))),
+        "lanes_mean": float(np.mean(np.sum(lane_mask, axis=1))),
+    }
+
+
+def source_motion(data: str, split: str, max_scenes: int) -> dict:
+    reader = ShardReader(evaluation_shards(data, split, max_scenes, progress=False))
+    scenes = [reader[i].example.scene for i in range(min(max_scenes, len(reader)))]
+    fields = ("agent_xy", "agent_valid", "future_xy", "future_valid", "agent_mask", "lane_mask")
+    return tv_motion(*(np.stack([np.asarray(getattr(s, f)) for s in scenes]) for f in fields))
+
+
+def main(argv) -> None:
+    del argv
+    bins = [
+        f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}"
+        for lo, hi in zip(SPEED_BINS_MPS[:-1], SPEED_BINS_MPS[1:], strict=True)
+    ]
+    print(
+        "| data | scenes | speed mean / median [m/s] | "
+        + " | ".join(f"{b} m/s [%]" for b in bins)
+        + " | future end [m] | agents | lanes |"
+    )
+    print("|---" * (6 + len(bins)) + "|")
+    for data in FLAGS.data:
+        source, _, path = data.partition(":")
+        name = f"{source}:{Path(path).name}" if sources.SOURCES[source].needs_path else data
+        generated = sources.SOURCES[source].split_size is not None  # sumo: splits of its own
+        split = FLAGS.split if generated or FLAGS.split == "all" else "all"
+        m = source_motion(data, split, FLAGS.max_scenes)
+        shares = " | ".join(f"{x:.1f}" for x in m["shares"])
+        print(
+            f"| {name} {split} | {m['scenes']} | {m['speed_mean']:.2f} / {m['speed_median']:.2f} "
+            f"| {shares} | {m['travel_mean']:.1f} | {m['agents_mean']:.1f} | "
+            f"{m['lanes_mean']:.1f} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    huge_pages.reexec()
+    console.quiet_libraries()
+    app.run(main)
