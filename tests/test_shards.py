@@ -124,6 +124,23 @@ def test_scene_mix_of_hand_built_futures(name):
     assert shards.CATEGORIES[int(record.example.category)] == name
 
 
+def test_a_standing_tv_with_tracking_noise_is_stationary_and_a_creeping_one_is_not():
+    """0.1 m of white noise per axis and step adds up to a path of about 5 m over 30 steps:
+    the rule is where the future stays, not how long its path is."""
+    rng = np.random.default_rng(0)
+    noisy = standing()
+    noisy.tracks_xy[0, noisy.num_history :] += rng.normal(0.0, 0.1, (NUM_FUTURE, 2))
+    path_m = np.sum(
+        np.linalg.norm(np.diff(noisy.tracks_xy[0, noisy.num_history - 1 :], axis=0), axis=1)
+    )
+    assert path_m > 3.0
+    assert shards.CATEGORIES[int(shards.make_record(noisy, SMALL).example.category)] == "stationary"
+    creeping = standing()
+    creeping.tracks_xy[0, creeping.num_history :, 0] = np.linspace(0.1, 3.0, NUM_FUTURE)
+    record = shards.make_record(creeping, SMALL)
+    assert shards.CATEGORIES[int(record.example.category)] == "straight"
+
+
 def test_scene_mix_of_a_curve_and_of_a_missing_future():
     bend = arc((0, 0), 0.0, 80.0, math.radians(22))  # 22 deg over ~31 m
     approach = line((-40, 0), (0, 0))

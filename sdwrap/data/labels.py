@@ -10,8 +10,11 @@ also counts as lane_change.
 Scene mix (`classify_tv_future`, thresholds in `MixConfig`), from the TV's valid ground-truth
 future in the TV frame, prefixed by its current position:
   unknown     fewer than 2 valid future steps;
-  stationary  the future path is shorter than `stationary_max_m` (2 m: slower than ~0.7 m/s on
-              average over 3 s), so its heading is noise;
+  stationary  the future stays within `stationary_max_m` (2 m: slower than ~0.7 m/s on
+              average over 3 s) of the current position, so its heading is noise. (Up to
+              `LABELS_VERSION` 1 the rule was a path shorter than 2 m, which the tracking noise
+              of a standing SUMO TV, 0.1 m per axis and step, takes past 2 m over 30 steps;
+              the real samples in ../shared/data get the same labels by both rules.)
   left_turn / right_turn  the heading change |dpsi| >= `turn_min_deg` (30 deg), left for
               dpsi > 0. dpsi is the end heading (the chord over the last `end_chord_m` = 2 m of
               the path, at most half of it) minus the TV's current heading
@@ -56,6 +59,9 @@ class _StageError(ValueError):
     def __init__(self, reason: str, error: Exception):
         super().__init__(f"{reason}: {error}")
         self.reason = reason
+
+
+LABELS_VERSION = 2  # bump with every change of the labels; part of the shard cache's key
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,7 +120,7 @@ def classify_tv_future(
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(steps)])
     length_m = float(arc[-1])
-    if length_m < config.stationary_max_m:
+    if np.max(np.linalg.norm(path - now, axis=1)) < config.stationary_max_m:
         return "stationary"
     chord_m = min(config.end_chord_m, length_m / 2)
     back = np.array(

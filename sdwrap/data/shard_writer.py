@@ -22,7 +22,7 @@ import numpy as np
 
 from sdwrap.centrelines import CentrelineConfig
 from sdwrap.data import sources
-from sdwrap.data.labels import CATEGORIES, MixConfig
+from sdwrap.data.labels import CATEGORIES, LABELS_VERSION, MixConfig
 from sdwrap.data.records import Record, _flat_spec, decode_record, encode_record
 from sdwrap.disk import NoSpaceError, free_space, is_no_space, megabytes
 from sdwrap.scene import SceneConfig
@@ -49,9 +49,10 @@ def config_hash(
     centreline_config: CentrelineConfig = CentrelineConfig(),
     mix_config: MixConfig = MixConfig(),
 ) -> str:
-    """16 hex digits of the SHA-256 of the format version and the three configs."""
+    """16 hex digits of the SHA-256 of the format and labels versions and the three configs."""
     text = json.dumps(_configs_json(scene_config, centreline_config, mix_config), sort_keys=True)
-    return hashlib.sha256(f"{FORMAT}/{FORMAT_VERSION}/{text}".encode()).hexdigest()[:16]
+    versions = f"{FORMAT}/{FORMAT_VERSION}/labels-{LABELS_VERSION}"
+    return hashlib.sha256(f"{versions}/{text}".encode()).hexdigest()[:16]
 
 
 def _configs_json(scene_config, centreline_config, mix_config) -> dict:
