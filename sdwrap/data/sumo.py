@@ -247,12 +247,12 @@ CITY = dataclasses.replace(
     ),
 )
 """The "city" preset (`--data=sumo:city`): TVs at city speeds, standing ones included. The
-default's TVs drive at 13.8 m/s on average (the first 500 val scenes, 1.2% slower than 0.5
-m/s); the real samples in ../shared/data at 6.6 (Argoverse 2 sensor windows, 16.7% standing)
-and 5.8 m/s (CommonRoad NGSIM). Here vehicles keep to 70% of the limit on average, traffic is
-two to four times denser (queues at the lights), and up to 16% of the TVs stand (the Argoverse
-2 windows' share by `sdwrap.data.labels`: under 2 m over the future), the other categories
-scaled to the rest."""
+default's TVs drive at 13.9 m/s on average (the first 500 val scenes, 3.8% slower than 0.5
+m/s); the real samples in ../shared/data at 5.4 (361 Argoverse 2 sensor windows, 14.7%
+standing) and 5.8 m/s (CommonRoad NGSIM; `python benchmarks/tv_motion.py`). Here vehicles
+keep to 70% of the limit on average, traffic is two to four times denser (queues at the
+lights), and up to 16% of the TVs stand (the Argoverse 2 windows' share by
+`sdwrap.data.labels`: under 2 m over the future), the other categories scaled to the rest."""
 
 PRESETS = {"": SumoConfig(), "city": CITY}
 """The named SUMO configs: the path of `--data=sumo:<preset>` (none: the default)."""
