@@ -22,6 +22,7 @@ from absl import app, flags
 from sdwrap import console, huge_pages
 from sdwrap.data import sources
 from sdwrap.data.loader import ShardReader
+from sdwrap.data.motion import SPEED_BINS_MPS, tv_motion
 from sdwrap.training.data import evaluation_shards
 
 _SHARED = Path(__file__).resolve().parents[2] / "shared/data"
@@ -39,36 +40,6 @@ flags.DEFINE_list(
 )
 flags.DEFINE_string("split", "val", "split of a generated source (sumo); real samples: all")
 flags.DEFINE_integer("max_scenes", 500, "records per source (its first ones)")
-
-SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, np.inf)
-SECOND_STEPS = 10  # 1 s at 10 Hz
-
-
-def tv_motion(agent_xy, agent_valid, future_xy, future_valid, agent_mask, lane_mask) -> dict:
-    """Statistics of a stack of scenes (leading axis S, TV = agent 0, TV frame, 10 Hz).
-
-    agent_xy (S, A, Th, 2), agent_valid (S, A, Th), future_xy (S, A, Tf, 2), future_valid
-    (S, A, Tf), agent_mask (S, A), lane_mask (S, L). A TV without both positions of its last
-    second, or without a valid future step, is left out of the speed or the travel."""
-    tv_xy, tv_valid = np.asarray(agent_xy)[:, 0], np.asarray(agent_valid)[:, 0]
-    timed = tv_valid[:, -1] & tv_valid[:, -1 - SECOND_STEPS]
-    step = tv_xy[:, -1] - tv_xy[:, -1 - SECOND_STEPS]
-    speed = np.linalg.norm(step, axis=-1)[timed] * (10.0 / SECOND_STEPS)
-    fut_xy, fut_valid = np.asarray(future_xy)[:, 0], np.asarray(future_valid)[:, 0]
-    has_future = fut_valid.any(axis=1)
-    last = fut_valid.shape[1] - 1 - np.argmax(fut_valid[:, ::-1], axis=1)
-    end = fut_xy[np.arange(len(fut_xy)), last]
-    travel = np.linalg.norm(end - tv_xy[:, -1], axis=-1)[has_future]
-    shares = np.histogram(speed, SPEED_BINS_MPS)[0] / max(len(speed), 1) * 100
-    return {
-        "scenes": len(tv_xy),
-        "speed_mean": float(np.mean(speed)) if len(speed) else float("nan"),
-        "speed_median": float(np.median(speed)) if len(speed) else float("nan"),
-        "shares": shares,
-        "travel_mean": float(np.mean(travel)) if len(travel) else float("nan"),
-        "agents_mean": float(np.mean(np.sum(agent_mask, axis=1))),
-        "lanes_mean": float(np.mean(np.sum(lane_mask, axis=1))),
-    }
 
 
 def source_motion(data: str, split: str, max_scenes: int) -> dict:
