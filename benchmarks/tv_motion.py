@@ -23,6 +23,7 @@ from sdwrap import console, huge_pages
 from sdwrap.data import sources
 from sdwrap.data.loader import ShardReader
 from sdwrap.data.motion import SPEED_BINS_MPS, tv_motion
+from sdwrap.data.records import stack_records
 from sdwrap.training.data import evaluation_shards
 
 _SHARED = Path(__file__).resolve().parents[2] / "shared/data"
@@ -44,9 +45,11 @@ flags.DEFINE_integer("max_scenes", 500, "records per source (its first ones)")
 
 def source_motion(data: str, split: str, max_scenes: int) -> dict:
     reader = ShardReader(evaluation_shards(data, split, max_scenes, progress=False))
-    scenes = [reader[i].example.scene for i in range(min(max_scenes, len(reader)))]
-    fields = ("agent_xy", "agent_valid", "future_xy", "future_valid", "agent_mask", "lane_mask")
-    return tv_motion(*(np.stack([np.asarray(getattr(s, f)) for s in scenes]) for f in fields))
+    scene = stack_records([reader[i] for i in range(min(max_scenes, len(reader)))]).example.scene
+    return tv_motion(
+        scene.agent_xy, scene.agent_valid, scene.future_xy, scene.future_valid,
+        scene.agent_mask, scene.lane_mask,
+    )  # fmt: skip
 
 
 def main(argv) -> None:

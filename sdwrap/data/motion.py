@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, np.inf)
-SECOND_STEPS = 10  # 1 s at 10 Hz
+DT_S = 0.1
+SECOND_STEPS = 10  # the speed is timed over 1 s
 
 
 def tv_motion(agent_xy, agent_valid, future_xy, future_valid, agent_mask, lane_mask) -> dict:
@@ -20,7 +21,7 @@ def tv_motion(agent_xy, agent_valid, future_xy, future_valid, agent_mask, lane_m
     tv_xy, tv_valid = np.asarray(agent_xy)[:, 0], np.asarray(agent_valid)[:, 0]
     timed = tv_valid[:, -1] & tv_valid[:, -1 - SECOND_STEPS]
     step = tv_xy[:, -1] - tv_xy[:, -1 - SECOND_STEPS]
-    speed = np.linalg.norm(step, axis=-1)[timed] * (10.0 / SECOND_STEPS)
+    speed = np.linalg.norm(step, axis=-1)[timed] / (SECOND_STEPS * DT_S)
     fut_xy, fut_valid = np.asarray(future_xy)[:, 0], np.asarray(future_valid)[:, 0]
     has_future = fut_valid.any(axis=1)
     last = fut_valid.shape[1] - 1 - np.argmax(fut_valid[:, ::-1], axis=1)
