@@ -41,7 +41,7 @@ from absl import app, flags
 from sdwrap import attack, benchmark, breakdown, compile_cache, console, huge_pages, report, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
-from sdwrap.training.data import evaluation_shards, prepared_shards
+from sdwrap.training.data import canonical_data, evaluation_shards, prepared_shards
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list(
@@ -161,7 +161,7 @@ def _write(results, names, seconds, pending, mix, out: Path) -> None:
     )
     source, _, _ = FLAGS.data.partition(":")
     generated = sources.SOURCES[source].path_option is not None  # the path is a preset
-    where = f"{FLAGS.data.rstrip(':')} {FLAGS.split}" if generated else FLAGS.data
+    where = f"{canonical_data(FLAGS.data)} {FLAGS.split}" if generated else FLAGS.data
     header = (
         f"# Scene attack: {results.num_scenes} scenes of {where}, {seconds:.0f} s of evaluation "
         f"({jax.device_count()} {jax.default_backend()} device(s)); learned rows: "
@@ -170,6 +170,9 @@ def _write(results, names, seconds, pending, mix, out: Path) -> None:
         f"{results.convention} convention. "
         f"MR1 '-': the model's modes have no ranking probabilities (CA's six weigh the same)."
     )
+    learned = [n for n in names if n in zoo.PREDICTORS] + ["lane_scorer"] * results.lane_prior
+    if learned:  # the missing rows train on the embedded default
+        header += f" Trained on: {zoo.describe_training_data(learned, FLAGS.runs, FLAGS.config)}."
     if pending:
         header += f" Rows still training: {', '.join(pending)}."
     tables = report.paper_tables(results, FLAGS.table, header)

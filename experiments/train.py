@@ -50,7 +50,8 @@ flags.DEFINE_string(
     "data",
     "sumo:",
     "data source, SOURCE:PATH: sumo: (the embedded default, simulated into cached shards on "
-    "first use; sumo:city its preset at city speeds with standing TVs), av2:DIR (e.g. "
+    "first use: its preset sumo:free_flow; sumo:city, at city speeds with standing TVs), "
+    "av2:DIR (e.g. "
     f"av2:{_SHARED_AV2}), commonroad:DIR, ...; the "
     "sources: " + sources.describe_sources(),
 )
@@ -72,7 +73,13 @@ flags.DEFINE_integer("batch_size", 0, "scenes per batch (0: the model's default;
 flags.DEFINE_string("report", "", "write the metrics as JSON to this file")
 flags.DEFINE_integer("epochs", 0, "training epochs (0: the model's default)")
 flags.DEFINE_float("learning_rate", 0.0, "base learning rate (0: the model's default)")
-flags.DEFINE_string("workdir", "", "checkpoints and logs (default: runs/<model>)")
+flags.DEFINE_string(
+    "runs",
+    str(zoo.DEFAULT_RUNS),
+    "the runs root: the default --workdir is under it, and the lane scorer whose prior the SD "
+    "rows validate with and the Cartesian row the report compares with are read from it",
+)
+flags.DEFINE_string("workdir", "", "checkpoints and logs (default: <runs>/<model>)")
 flags.DEFINE_bool("resume", False, "continue the run in --workdir from its newest checkpoint")
 flags.DEFINE_integer("max_steps", 0, "stop after this many training steps in total (0: all)")
 flags.DEFINE_integer(
@@ -103,10 +110,11 @@ def train_learned(name: str) -> dict[str, float]:
     for field in ("epochs", "batch_size", "learning_rate", "max_steps", "eval_every"):
         if getattr(FLAGS, field):
             overrides[field] = getattr(FLAGS, field)
-    workdir = FLAGS.workdir or zoo.run_dir(name, config=FLAGS.config)
+    workdir = FLAGS.workdir or zoo.run_dir(name, FLAGS.runs, FLAGS.config)
     out, val_reader, prior = zoo.train_named(
         name,
         data=FLAGS.data,
+        runs=FLAGS.runs,
         config=FLAGS.config,
         workdir=workdir,
         resume=FLAGS.resume,
@@ -125,9 +133,10 @@ def perturbed_report(name: str, workdir, reader: ShardReader, prior) -> None:
     """The report on the first `--report_scenes` val scenes, beside the Cartesian counterpart if
     that is trained, else beside CA."""
     family, _, _ = zoo.parse_model_name(name)
-    rivals = [family] if name != family and zoo.trained(family, config=FLAGS.config) else ["ca"]
-    entries = [zoo.entry(name, reader, config=FLAGS.config, workdir=workdir)]
-    entries += [zoo.entry(r, reader, config=FLAGS.config) for r in rivals]
+    rival_trained = zoo.trained(family, FLAGS.runs, FLAGS.config)
+    rivals = [family] if name != family and rival_trained else ["ca"]
+    entries = [zoo.entry(name, reader, FLAGS.runs, config=FLAGS.config, workdir=workdir)]
+    entries += [zoo.entry(r, reader, FLAGS.runs, config=FLAGS.config) for r in rivals]
     print(report.perturbed_report(entries, reader, prior, FLAGS.report_scenes,
                                   progress=FLAGS.progress,
                                   convention=FLAGS.attack_convention))  # fmt: skip

@@ -8,6 +8,7 @@ metrics.csv and run.json, as written by `sdwrap.training.train`.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -17,11 +18,12 @@ from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
 from sdwrap.models.base import Model
 from sdwrap.training import Checkpoints, TrainConfig, restore_params, train
-from sdwrap.training.data import prepared_shards
+from sdwrap.training.data import canonical_data, prepared_shards
 from sdwrap.training.loop import load_calibration, restore_run
 from sdwrap.training.tasks import calibrated_prediction, lane_scorer_task, predictor_task
 
 DEFAULT_RUNS = Path("runs")
+TRAINING_DATA_KEY = "training_data"  # in run.json
 BASELINES = ("ca", "ca_sd")
 # A predictor name is <family>[_sd|_do|_nh]: the frame it trains in, or its history option.
 FAMILIES = ("lanegcn", "mpp")
@@ -294,6 +296,18 @@ def trained(name: str, runs: str | Path = DEFAULT_RUNS, config: str = "small") -
     return bool(steps) and load_calibration(run_dir(name, runs, config), max(steps)) is not None
 
 
+def describe_training_data(
+    names: list[str], runs: str | Path = DEFAULT_RUNS, config: str = "small"
+) -> str:
+    """'sumo:city (LaneGCN, MultiPath++); not recorded (LaneGCN-NH)': what the named rows'
+    runs were trained on, for a table's header."""
+    by_data: dict[str, list[str]] = {}
+    for name in names:
+        data = training_data(name, runs, config) or "not recorded"
+        by_data.setdefault(data, []).append(display_name(name))
+    return "; ".join(f"{data} ({', '.join(rows)})" for data, rows in by_data.items())
+
+
 def lane_scorer_prior(
     reader: ShardReader, runs: str | Path = DEFAULT_RUNS, config: str = "small"
 ) -> Prior | None:
@@ -339,8 +353,28 @@ def train_named(
         train_cfg,
         workdir or run_dir(name, runs, config),
         resume=resume,
+        # Which scenes the run learned from, so that a benchmark can say what its rows were
+        # trained on (a default dataset that changes would otherwise go unnoticed).
+        extra_meta={TRAINING_DATA_KEY: _training_data_record(data, train_reader)},
     )
     return out, val_reader, prior
+
+
+def _training_data_record(data: str, train_reader: ShardReader) -> dict[str, str]:
+    return {"data": canonical_data(data), "train_shards": train_reader.directory.name}
+
+
+def training_data(
+    name: str, runs: str | Path = DEFAULT_RUNS, config: str = "small", workdir=None
+) -> str | None:
+    """The `--data` a learned row's run was trained on (from its run.json), None for a run that
+    predates the record or has no run.json."""
+    path = Path(workdir or run_dir(name, runs, config)) / "run.json"
+    try:
+        recorded = json.loads(path.read_text()).get(TRAINING_DATA_KEY)
+    except (OSError, ValueError):
+        return None
+    return recorded.get("data") if isinstance(recorded, dict) else None
 
 
 def _train_named_quietly(name: str, runs: str, config: str, progress: bool) -> None:

@@ -325,7 +325,7 @@ def test_the_baselines_on_the_cached_records_score_as_on_the_scenarios(scenarios
 def test_a_preset_is_named_by_the_data_path_and_keys_its_own_cache(tmp_path, monkeypatch):
     """`--data=sumo:city` reads the city preset; its shards live under a key of their own that
     does not depend on the working directory; an unknown preset names the known ones."""
-    from sdwrap.training.data import shard_directory, source_options
+    from sdwrap.training.data import canonical_data, shard_directory, source_options
 
     assert source_options("sumo", "val", "city") == {"split": "val", "preset": "city"}
     assert source_options("sumo", "val", "") == {"split": "val"}
@@ -334,6 +334,12 @@ def test_a_preset_is_named_by_the_data_path_and_keys_its_own_cache(tmp_path, mon
     assert sumo._config_and_split({"split": "val", "preset": "city"}) == (sumo.CITY, "val")
     city = shard_directory("sumo:city", "val")
     assert city != shard_directory("sumo:", "val")
+    # No path is the default preset, named: one dataset, one cache, one name in run.json.
+    assert sumo._config_and_split({"split": "val"}) == (sumo.SumoConfig(), "val")
+    assert sumo.PRESETS[sumo.DEFAULT_PRESET] == sumo.SumoConfig()
+    assert canonical_data("sumo:") == f"sumo:{sumo.DEFAULT_PRESET}" == "sumo:free_flow"
+    assert shard_directory("sumo:", "val") == shard_directory("sumo:free_flow", "val")
+    assert canonical_data("av2:some/dir") == "av2:some/dir"
     monkeypatch.chdir(tmp_path)
     assert shard_directory("sumo:city", "val") == city
     with pytest.raises(ValueError, match="'city'"):

@@ -278,20 +278,41 @@ def test_tensorboard_gets_loss_learning_rate_throughput_and_val_metrics(readers_
     assert scalars["train/learning_rate"][0][1] == pytest.approx(CONFIG.learning_rate)
 
 
-def _train_command(workdir: Path, *flags: str) -> subprocess.CompletedProcess:
-    """A lane-scorer run on two links to the Argoverse 2 sample: one unit trains, one validates."""
-    data = workdir.parent / "av2"
+def _av2_two_logs(tmp: Path) -> Path:
+    """Two links to the Argoverse 2 sample: one unit trains, one validates."""
+    data = tmp / "av2"
     for name in ("a", "b"):
         data.mkdir(exist_ok=True)
         if not (data / name).exists():
             (data / name).symlink_to(AV2_SAMPLE, target_is_directory=True)
-    env = {**os.environ, "SDWRAP_CACHE": str(workdir.parent / "cache")}
+    return data
+
+
+def _train_command(tmp: Path, *flags: str) -> subprocess.CompletedProcess:
+    """A one-epoch lane-scorer run on `_av2_two_logs`, its shard cache under `tmp`."""
+    env = {**os.environ, "SDWRAP_CACHE": str(tmp / "cache")}
     return subprocess.run(
-        [sys.executable, "experiments/train.py", "--model=lane_scorer", f"--data=av2:{data}",
-         "--batch_size=1", "--epochs=1", f"--workdir={workdir}", "--report_scenes=0",
-         "--noprogress", *flags],
+        [sys.executable, "experiments/train.py", "--model=lane_scorer",
+         f"--data=av2:{_av2_two_logs(tmp)}", "--batch_size=1", "--epochs=1",
+         "--report_scenes=0", "--noprogress", *flags],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
+
+
+def test_a_run_lands_under_runs_and_records_what_it_was_trained_on(tmp_path):
+    """`--runs` roots the default workdir; run.json names the data (the benchmark's header
+    quotes it), so rows trained on another dataset than the default are never mistaken."""
+    from sdwrap import zoo
+
+    runs = tmp_path / "runs"
+    done = _train_command(tmp_path, f"--runs={runs}")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert zoo.trained("lane_scorer", runs)
+    data = f"av2:{_av2_two_logs(tmp_path)}"
+    assert zoo.training_data("lane_scorer", runs) == data
+    assert zoo.describe_training_data(["lane_scorer", "mpp"], runs) == (
+        f"{data} (lane scorer); not recorded (MultiPath++)"
+    )
 
 
 VERBOSE_CHECKPOINT = """
@@ -325,7 +346,7 @@ def test_the_command_line_says_the_workdir_is_in_use_in_one_line(tmp_path):
         WorkdirLock(workdir).path.write_text(
             f'{{"pid": {holder.pid}, "host": "{socket.gethostname()}", "started": 0}}'
         )
-        done = _train_command(workdir)
+        done = _train_command(tmp_path, f"--workdir={workdir}")
     finally:
         holder.kill()
         holder.wait()

@@ -36,6 +36,8 @@ class Source:
     needs_path: False for a source that reads no files (sumo).
     path_option: the reader option a PATH sets for such a source (sumo: its preset), None for
       a source whose PATH is where its files are.
+    default_path: () -> the PATH that an empty one stands for (sumo: its default preset), so
+      that 'sumo:' and 'sumo:<that preset>' are one dataset with one cache; None: no default.
     """
 
     name: str
@@ -48,6 +50,7 @@ class Source:
     cache_key: Callable[[Mapping[str, Any]], Any] | None = None
     needs_path: bool = True
     path_option: str | None = None
+    default_path: Callable[[], str] | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -216,6 +219,13 @@ def _sumo(function: str) -> Callable:
     return call
 
 
+def _sumo_default_preset() -> str:
+    _entry_point("sumo")
+    from sdwrap.data import sumo
+
+    return sumo.DEFAULT_PRESET
+
+
 SOURCES: dict[str, Source] = {
     s.name: s
     for s in (
@@ -229,7 +239,8 @@ SOURCES: dict[str, Source] = {
         ),
         Source(
             "sumo",
-            "SUMO-simulated default dataset (simulated on first use; no path, or a preset: city)",
+            "SUMO-simulated default dataset (simulated on first use; no path, or a preset: "
+            "free_flow, the default, or city)",
             _sumo("network_units"),
             _lazy_load("sumo"),
             unit_hint="a simulated network, <split>/<index>; is the split empty?",
@@ -237,6 +248,7 @@ SOURCES: dict[str, Source] = {
             cache_key=_sumo("cache_key"),
             needs_path=False,
             path_option="preset",
+            default_path=_sumo_default_preset,
         ),
         Source(
             "commonroad",

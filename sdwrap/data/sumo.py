@@ -254,8 +254,11 @@ keep to 70% of the limit on average, traffic is two to four times denser (queues
 lights), and up to 16% of the TVs stand (the Argoverse 2 windows' share by
 `sdwrap.data.labels`: under 2 m over the future), the other categories scaled to the rest."""
 
-PRESETS = {"": SumoConfig(), "city": CITY}
-"""The named SUMO configs: the path of `--data=sumo:<preset>` (none: the default)."""
+PRESETS = {"free_flow": SumoConfig(), "city": CITY}
+"""The named SUMO configs: the path of `--data=sumo:<preset>`. "free_flow" is `SumoConfig()`:
+sparse traffic at the speed limit."""
+DEFAULT_PRESET = "free_flow"
+"""The preset of `--data=sumo:` (no path): the embedded default dataset."""
 
 
 @functools.cache
@@ -337,7 +340,7 @@ def _config_and_split(options: Mapping[str, Any]) -> tuple[SumoConfig, str]:
     split = str(options.get("split", "train"))
     if split not in SPLITS:
         raise ValueError(f"sumo option split={split!r}; choose from {', '.join(SPLITS)}")
-    preset = str(options.get("preset", ""))
+    preset = str(options.get("preset") or DEFAULT_PRESET)
     if preset not in PRESETS:
         raise ValueError(
             f"sumo preset {preset!r} (--data=sumo:{preset}): choose from "

@@ -47,14 +47,23 @@ def cache_root() -> Path:
 
 
 def parse_data(data: str) -> tuple[str, str]:
-    """'SOURCE:PATH' -> (source, path); a ValueError naming the known sources otherwise."""
+    """'SOURCE:PATH' -> (source, path), an empty PATH replaced by the source's default
+    (`Source.default_path`: 'sumo:' is 'sumo:free_flow'); a ValueError naming the known
+    sources otherwise."""
     source, _, path = data.partition(":")
     if source not in sources.source_names():
         raise ValueError(
             f"data {data!r}: unknown source {source!r}; "
             f"available: {', '.join(sources.source_names())}"
         )
-    return source, path
+    default = sources.SOURCES[source].default_path
+    return source, path or (default() if default else "")
+
+
+def canonical_data(data: str) -> str:
+    """'SOURCE:PATH' with the default PATH filled in: the name of one dataset however it was
+    spelled (what a run records it was trained on)."""
+    return ":".join(parse_data(data))
 
 
 def _split_source(source: str, path: str, split: str, split_config: SplitConfig):
