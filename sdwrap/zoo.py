@@ -346,6 +346,9 @@ def train_named(
     train_reader = ShardReader(prepared_shards(data, "train", **splits))
     val_reader = ShardReader(prepared_shards(data, "val", **splits))
     prior = None if name == "lane_scorer" else lane_scorer_prior(val_reader, runs, config)
+    # Which scenes the run learned from, so that a benchmark can say what its rows were trained
+    # on (a default dataset that changes would otherwise go unnoticed).
+    learned_from = {"data": canonical_data(data), "train_shards": train_reader.directory.name}
     out = train(
         task(name, config, prior=prior),
         train_reader,
@@ -353,23 +356,15 @@ def train_named(
         train_cfg,
         workdir or run_dir(name, runs, config),
         resume=resume,
-        # Which scenes the run learned from, so that a benchmark can say what its rows were
-        # trained on (a default dataset that changes would otherwise go unnoticed).
-        extra_meta={TRAINING_DATA_KEY: _training_data_record(data, train_reader)},
+        extra_meta={TRAINING_DATA_KEY: learned_from},
     )
     return out, val_reader, prior
 
 
-def _training_data_record(data: str, train_reader: ShardReader) -> dict[str, str]:
-    return {"data": canonical_data(data), "train_shards": train_reader.directory.name}
-
-
-def training_data(
-    name: str, runs: str | Path = DEFAULT_RUNS, config: str = "small", workdir=None
-) -> str | None:
+def training_data(name: str, runs: str | Path = DEFAULT_RUNS, config: str = "small") -> str | None:
     """The `--data` a learned row's run was trained on (from its run.json), None for a run that
     predates the record or has no run.json."""
-    path = Path(workdir or run_dir(name, runs, config)) / "run.json"
+    path = run_dir(name, runs, config) / "run.json"
     try:
         recorded = json.loads(path.read_text()).get(TRAINING_DATA_KEY)
     except (OSError, ValueError):
