@@ -19,9 +19,9 @@ probability and its path length, the mean sorted probabilities, and each mode's 
 and spread (x ahead, y to the left [m]). For rows with ranking probabilities, misses by the
 TV's speed: MR1 beside the best mode's miss rate (the floor a perfect ranking leaves), per speed
 bin, so a dataset of faster TVs shows as such. With an SD row, how far the futures move sideways
-in the frame of C*, the TV's against those of the other actors LaneGCN supervises (what an SD
-row's heads are trained on). Rows without a checkpoint are skipped with a note.
-Writes <output_dir>/modes.md and modes.json.
+and backwards in the frame of C*, the TV's against those of the other actors LaneGCN
+supervises (what an SD row's heads are trained on). Rows without a checkpoint are skipped
+with a note. Writes <output_dir>/modes.md and modes.json.
 """
 
 from __future__ import annotations
@@ -46,7 +46,12 @@ from sdwrap.diagnostics import (
     mode_diagnostics,
     summarise_modes,
 )
-from sdwrap.models.lanegcn import sideways_move
+from sdwrap.models.lanegcn import (
+    SD_BACKWARD_MAX_M,
+    SD_SIDEWAYS_MAX_M,
+    backward_move,
+    sideways_move,
+)
 from sdwrap.training.data import epoch_batches, evaluation_shards
 from sdwrap.wrapper import frame_of_training_centreline
 
@@ -111,6 +116,7 @@ def _sideways_view():
         along = jnp.cos(f.agent_heading[:, -1]) >= 0
         return {
             "move_m": sideways_move(f.future_xy, f.future_valid, f.agent_xy[:, -1]),
+            "back_m": backward_move(f.future_xy, f.future_valid, f.agent_xy[:, -1]),
             "counted": along & f.agent_valid[:, -1] & (last >= 1),
         }
 
@@ -118,12 +124,14 @@ def _sideways_view():
 
 
 def _sideways_rows(values) -> list[list[str]]:
-    move, counted = values["move_m"], values["counted"]
+    move, back, counted = values["move_m"], values["back_m"], values["counted"]
     rows = []
     for who, column in (("TV", slice(0, 1)), ("other actors heading along it", slice(1, None))):
         x = move[:, column][counted[:, column]]
+        b = back[:, column][counted[:, column]]
         shares = [f"{100 * np.mean(x > m):.1f}" if x.size else "-" for m in SIDEWAYS_M]
-        rows.append([who, str(x.size), *shares, f"{x.mean():.2f}" if x.size else "-"])
+        behind = f"{100 * np.mean(b > SD_BACKWARD_MAX_M):.2f}" if b.size else "-"
+        rows.append([who, str(x.size), *shares, f"{x.mean():.2f}" if x.size else "-", behind])
     return rows
 
 
@@ -298,12 +306,20 @@ def main(argv):
         ]
     if sideways is not None:
         parts += [
-            "## Sideways moves in the frame of the TV's training centreline C* (what an SD "
-            "row's heads are trained on: the TV and the other actors LaneGCN supervises)",
+            "## Sideways and backward moves in the frame of the TV's training centreline C* "
+            "(what an SD row's heads are trained on: the TV and the other actors LaneGCN "
+            f"supervises; the SD config leaves out those more than {SD_SIDEWAYS_MAX_M:g} m "
+            f"sideways or {SD_BACKWARD_MAX_M:g} m behind)",
             benchmark.markdown(
-                ["agents", "futures", *(f"> {m:g} m [%]" for m in SIDEWAYS_M), "mean [m]"],
+                [
+                    "agents",
+                    "futures",
+                    *(f"sideways > {m:g} m [%]" for m in SIDEWAYS_M),
+                    "sideways mean [m]",
+                    f"ending > {SD_BACKWARD_MAX_M:g} m behind [%]",
+                ],
                 sideways,
-            ),
+            ),  # fmt: skip
         ]
     if skipped:
         parts.append("Skipped (no checkpoint):\n" + "\n".join(f"- {s}" for s in skipped))

@@ -564,17 +564,35 @@ def test_sideways_move_is_the_lateral_offset_at_the_last_valid_future_step():
     np.testing.assert_allclose(move, [5.0, abs(6.0 * 9 / 29 - 1.0), 0.0], rtol=1e-6)
 
 
-def test_the_sd_config_drops_exactly_the_actors_moving_sideways(model, scenes):
+def test_backward_move_is_how_far_the_last_valid_future_step_lies_behind():
+    future = np.zeros((3, 30, 2), np.float32)
+    future[:, :, 0] = np.linspace(-1.0, -7.0, 30)
+    future[2, :, 0] = np.linspace(1.0, 9.0, 30)
+    valid = np.ones((3, 30), bool)
+    valid[1, 10:] = False  # last valid step 9
+    now = np.array([[0.0, 5.0], [0.0, 5.0], [0.0, 5.0]], np.float32)
+    back = np.asarray(lg.backward_move(jnp.asarray(future), jnp.asarray(valid), jnp.asarray(now)))
+    np.testing.assert_allclose(back, [7.0, 1.0 + 6.0 * 9 / 29, -9.0], rtol=1e-6)
+    valid[0] = False
+    back = lg.backward_move(jnp.asarray(future), jnp.asarray(valid), jnp.asarray(now))
+    assert float(back[0]) == 0.0
+
+
+def test_the_sd_config_drops_exactly_the_actors_moving_sideways_or_backwards(model, scenes):
     """`sd_config`: an actor whose future ends more than `SD_SIDEWAYS_MAX_M` sideways of where
-    it is leaves the loss exactly as if its future were unknown; one within it, and the TV
-    however far it moves, stay supervised; the parameters are the same."""
+    it is, or more than `SD_BACKWARD_MAX_M` behind it, leaves the loss exactly as if its future
+    were unknown; one within both, and the TV however it moves, stay supervised; the parameters
+    are the same."""
     scene = jax.tree.map(jnp.asarray, scenes[0])
     params = model.init(jax.random.key(1), scene, None)
     graph = model.graph_fn(scenes[0])
     sd = lg.lanegcn_model(lg.sd_config(TINY), SCENE)
     assert sd.config.supervise_sideways_max_m == lg.SD_SIDEWAYS_MAX_M
+    assert sd.config.supervise_backward_max_m == lg.SD_BACKWARD_MAX_M
     assert lg.sd_config("small") == dataclasses.replace(
-        lg.get_config("small"), supervise_sideways_max_m=lg.SD_SIDEWAYS_MAX_M
+        lg.get_config("small"),
+        supervise_sideways_max_m=lg.SD_SIDEWAYS_MAX_M,
+        supervise_backward_max_m=lg.SD_BACKWARD_MAX_M,
     )
 
     jitted = {id(m): jax.jit(m.loss) for m in (model, sd)}
@@ -582,21 +600,33 @@ def test_the_sd_config_drops_exactly_the_actors_moving_sideways(model, scenes):
     def loss(m, s):
         return float(jitted[id(m)](params, s, graph, jax.random.key(0))[0])
 
-    def shifted(s, agent, dy):
+    def shifted(s, agent, dy, axis=1):
         ramp = jnp.linspace(0.0, dy, s.future_xy.shape[1])
-        return s.replace(future_xy=s.future_xy.at[agent, :, 1].add(ramp))
+        return s.replace(future_xy=s.future_xy.at[agent, :, axis].add(ramp))
+
+    def unknown(s, agent):
+        return s.replace(future_valid=s.future_valid.at[agent].set(False))
 
     move = lg.sideways_move(scene.future_xy, scene.future_valid, scene.agent_xy[:, -1])
     assert float(jnp.max(move[:3])) < 1.0  # the fork scene's actors drive along
     assert loss(sd, scene) == pytest.approx(loss(model, scene), rel=1e-6)
     away = shifted(scene, 1, 2 * lg.SD_SIDEWAYS_MAX_M)
-    unknown = away.replace(future_valid=away.future_valid.at[1].set(False))
-    assert loss(sd, away) == pytest.approx(loss(model, unknown), rel=1e-6)
+    assert loss(sd, away) == pytest.approx(loss(model, unknown(away, 1)), rel=1e-6)
     assert loss(sd, away) != pytest.approx(loss(model, away), rel=1e-4)
     near = shifted(scene, 1, 0.5 * lg.SD_SIDEWAYS_MAX_M)
     assert loss(sd, near) == pytest.approx(loss(model, near), rel=1e-6)
     tv_away = shifted(scene, 0, 3 * lg.SD_SIDEWAYS_MAX_M)
     assert loss(sd, tv_away) == pytest.approx(loss(model, tv_away), rel=1e-6)
+    # Backwards along the frame: the actor's whole forward travel undone, and more.
+    offset = lg.future_offset(scene.future_xy, scene.future_valid, scene.agent_xy[:, -1])
+    travel = float(offset[1, 0])
+    back = shifted(scene, 1, -(travel + 2 * lg.SD_BACKWARD_MAX_M), axis=0)
+    assert loss(sd, back) == pytest.approx(loss(model, unknown(back, 1)), rel=1e-6)
+    assert loss(sd, back) != pytest.approx(loss(model, back), rel=1e-4)
+    slow = shifted(scene, 1, -(travel + 0.5 * lg.SD_BACKWARD_MAX_M), axis=0)
+    assert loss(sd, slow) == pytest.approx(loss(model, slow), rel=1e-6)
+    tv_back = shifted(scene, 0, -(30.0 + 2 * lg.SD_BACKWARD_MAX_M), axis=0)
+    assert loss(sd, tv_back) == pytest.approx(loss(model, tv_back), rel=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------

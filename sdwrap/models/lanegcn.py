@@ -92,6 +92,9 @@ class LaneGCNConfig:
       sideways in the scene's frame (`sideways_move`), the TV always; None: no such limit. For
       training in the frame of C* (`sd_config`), where the TV's own future stays along the
       frame's x axis and the other actors' need not.
+    supervise_backward_max_m: supervise only the actors whose future ends at most this far
+      behind where they are along the scene's x axis (`backward_move`), the TV always; None:
+      no such limit. For `sd_config`, where the TV never drives backwards along C*.
     output_frame: "scene" (official): each head regresses positions in the scene's frame, so
       with every actor supervised a head can specialise in actors that drive against the TV
       (oncoming traffic) and point behind the TV itself; "actor": each head regresses in the
@@ -129,6 +132,7 @@ class LaneGCNConfig:
     supervise_all_actors: bool = True
     supervise_heading_max_rad: float | None = None
     supervise_sideways_max_m: float | None = None
+    supervise_backward_max_m: float | None = None
     output_frame: str = "scene"
     max_lanes: int | None = None
     max_agents: int | None = None
@@ -195,11 +199,26 @@ CONFIGS = {
 # whose future stays within a lane change of where they are, as the TV's does.
 SD_SIDEWAYS_MAX_M = 3.5
 
+# With the sideways limit alone, LaneGCN-SD (city data, reproduce budget, 2026-12-25) gave one of
+# its six heads to actors driving backwards along C*: it ended 16.6 m behind the TV, had mean
+# probability 0.003 and was never the TV's min-FDE head. Of the other actors it supervised on
+# 2,000 city val scenes, 1.06% end more than 1 m behind where they are, 340 of those 473 after a
+# history standing still: the SUMO scenes, like Argoverse 1's, carry no recorded yaw, so a car
+# that stands has the TV's heading and one waiting on the opposite lane counts as heading along
+# C*. The TV itself did so in 4 of 2,000 scenes. Supervise the actors whose future does not
+# run backwards.
+SD_BACKWARD_MAX_M = 1.0
+
 
 def sd_config(config: str | LaneGCNConfig) -> LaneGCNConfig:
     """The config of a LaneGCN trained in the frame of C* (the SD twin): `config` with only
-    the actors whose future stays along the frame supervised (`SD_SIDEWAYS_MAX_M`)."""
-    return dataclasses.replace(get_config(config), supervise_sideways_max_m=SD_SIDEWAYS_MAX_M)
+    the actors whose future stays along the frame, neither sideways (`SD_SIDEWAYS_MAX_M`) nor
+    backwards (`SD_BACKWARD_MAX_M`), supervised."""
+    return dataclasses.replace(
+        get_config(config),
+        supervise_sideways_max_m=SD_SIDEWAYS_MAX_M,
+        supervise_backward_max_m=SD_BACKWARD_MAX_M,
+    )
 
 
 def get_config(config: str | LaneGCNConfig) -> LaneGCNConfig:
@@ -714,13 +733,25 @@ def _smooth_l1(x):
     return jnp.where(ax < 1.0, 0.5 * x * x, ax - 0.5)  # beta = 1
 
 
-def sideways_move(future_xy, future_valid, agent_xy_now):
-    """Per agent, |y at its last valid future step - y now| in the scene's frame; 0 without a
-    valid future step. future_xy (A, Tf, 2), future_valid (A, Tf), agent_xy_now (A, 2)."""
+def future_offset(future_xy, future_valid, agent_xy_now):
+    """Per agent, (its position at its last valid future step - its position now) (A, 2) in
+    the scene's frame; 0 without a valid future step. future_xy (A, Tf, 2), future_valid
+    (A, Tf), agent_xy_now (A, 2)."""
     steps = jnp.arange(future_valid.shape[-1])
     last = jnp.max(jnp.where(future_valid, steps, -1), axis=-1)
-    y_end = jnp.take_along_axis(future_xy[..., 1], jnp.maximum(last, 0)[:, None], axis=-1)[:, 0]
-    return jnp.where(last >= 0, jnp.abs(y_end - agent_xy_now[:, 1]), 0.0)
+    end = jnp.take_along_axis(future_xy, jnp.maximum(last, 0)[:, None, None], axis=-2)[:, 0]
+    return jnp.where((last >= 0)[:, None], end - agent_xy_now, 0.0)
+
+
+def sideways_move(future_xy, future_valid, agent_xy_now):
+    """Per agent, |y at its last valid future step - y now| in the scene's frame."""
+    return jnp.abs(future_offset(future_xy, future_valid, agent_xy_now)[:, 1])
+
+
+def backward_move(future_xy, future_valid, agent_xy_now):
+    """Per agent, how far its last valid future step lies behind where it is now along the scene's
+    x axis, x now - x then (negative: ahead; `future_offset`)."""
+    return -future_offset(future_xy, future_valid, agent_xy_now)[:, 0]
 
 
 def lanegcn_loss_terms(
@@ -813,6 +844,9 @@ def supervised_actors(cfg: LaneGCNConfig, feats: Features, is_tv, future_xy, fut
     if cfg.supervise_sideways_max_m is not None:
         move = sideways_move(future_xy, future_valid, feats.actor_ctrs)
         supervised = supervised & ((move <= cfg.supervise_sideways_max_m) | is_tv)
+    if cfg.supervise_backward_max_m is not None:
+        back = backward_move(future_xy, future_valid, feats.actor_ctrs)
+        supervised = supervised & ((back <= cfg.supervise_backward_max_m) | is_tv)
     return supervised
 
 
