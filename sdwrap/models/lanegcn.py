@@ -206,7 +206,8 @@ SD_SIDEWAYS_MAX_M = 3.5
 # history standing still: the SUMO scenes, like Argoverse 1's, carry no recorded yaw, so a car
 # that stands has the TV's heading and one waiting on the opposite lane counts as heading along
 # C*. The TV itself did so in 4 of 2,000 scenes. Supervise the actors whose future does not
-# run backwards.
+# run backwards. Trained again so (same budget and data, 500 city val scenes): the least-winning
+# own head 0.0 -> 7.8%, MIED 9.39 -> 2.22 m, minADE 0.361 -> 0.356 m, top-1 rank 0.97 -> 1.11.
 SD_BACKWARD_MAX_M = 1.0
 
 
