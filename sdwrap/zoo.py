@@ -77,17 +77,8 @@ def _family(name: str) -> str:
     return name.split("_")[0] if name != "lane_scorer" else name
 
 
-def _times_the_epochs(config: TrainConfig, factor: int) -> TrainConfig:
-    """`config` trained `factor` times as many epochs, its lr drops at the same fractions."""
-    return dataclasses.replace(
-        config,
-        epochs=factor * config.epochs,
-        lr_boundaries=tuple(factor * b for b in config.lr_boundaries),
-    )
-
-
 _MPP_REPRODUCE = dataclasses.replace(
-    TRAIN_CONFIGS["mpp"], epochs=32, lr_boundaries=(24, 28), lr_factors=(0.3, 0.03)
+    TRAIN_CONFIGS["mpp"], epochs=48, lr_boundaries=(36, 42), lr_factors=(0.3, 0.03)
 )
 
 
@@ -120,7 +111,11 @@ REPRODUCE_TRAIN_CONFIGS = {
     # 56.4%, top-1 rank 1.52 -> 1.44, in 49.5 min. A second drop, x0.03 from epoch 28 (the
     # same run to there): minADE 0.691 -> 0.654 m (0.49x CA's; the last four epochs
     # 0.651-0.661, against 0.677-0.704), ORP 4.3 -> 4.2%, MR1 56.4 -> 57.8%, top-1 rank 1.44
-    # -> 1.46, in 53 min.
+    # -> 1.46, in 53 min. On the city data (`sumo.CITY`, 2026-12-25, 500 val scenes) 32
+    # epochs (drops after 24 and 28) gave minADE 0.474 m, 0.52x CA's, in 34 min; 48 (drops
+    # after 36 and 42, the same fractions) gave 0.445 m (0.49x), its val curve after the drops 0.441-0.452 against 0.474-0.479,
+    # in 61 min (stopped and resumed once after its 40th, evaluations sharing the machine for
+    # most of the first 40; the 32 epochs took 34 alone).
     "mpp": _MPP_REPRODUCE,
     # MultiPath++-SD's loop is slower than MultiPath++'s (the small budget: 25 against 21 min
     # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
@@ -129,8 +124,10 @@ REPRODUCE_TRAIN_CONFIGS = {
     # was at 1.31x its minADE, and its curve matched MultiPath++'s at equal samples with the
     # history. With twice the epochs, the drops at the same fractions (2026-12-24, 500 val
     # scenes, 53.8 min): minADE 0.857 -> 0.645 m (0.99x MultiPath++'s), ORP 6.8 -> 3.7%, MR1
-    # 67.6 -> 56.8%, still 67-77% off the road under the attacks.
-    "mpp_do": _times_the_epochs(_MPP_REPRODUCE, 2),
+    # 67.6 -> 56.8%, still 67-77% off the road under the attacks. On the city data twice
+    # MultiPath++'s 48 epochs would take about 100 min; it gets the 54 that fit the hour
+    # (drops after 40 and 47, about the same fractions).
+    "mpp_do": dataclasses.replace(_MPP_REPRODUCE, epochs=54, lr_boundaries=(40, 47)),
 }
 # Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 18
 # epochs in 53.7 min with the flat batch, the end-of-run report included, a test suite
