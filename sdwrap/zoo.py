@@ -113,9 +113,9 @@ REPRODUCE_TRAIN_CONFIGS = {
     # 0.651-0.661, against 0.677-0.704), ORP 4.3 -> 4.2%, MR1 56.4 -> 57.8%, top-1 rank 1.44
     # -> 1.46, in 53 min. On the city data (`sumo.CITY`, 2026-12-25, 500 val scenes) 32
     # epochs (drops after 24 and 28) gave minADE 0.474 m, 0.52x CA's, in 34 min; 48 (drops
-    # after 36 and 42, the same fractions) gave 0.445 m (0.49x), its val curve after the drops 0.441-0.452 against 0.474-0.479,
-    # in 61 min (stopped and resumed once after its 40th, evaluations sharing the machine for
-    # most of the first 40; the 32 epochs took 34 alone).
+    # after 36 and 42, the same fractions) gave 0.445 m (0.49x), its val curve after the
+    # second drop 0.441-0.452 against 0.474-0.479, in 61 min (stopped and resumed once after
+    # its 40th, evaluations sharing the machine for most of the first 40; the 32 took 34 alone).
     "mpp": _MPP_REPRODUCE,
     # MultiPath++-SD's loop is slower than MultiPath++'s (the small budget: 25 against 21 min
     # for the same 12 epochs), and 24 epochs were estimated at 64 min, over the hour: it gets 20.
@@ -125,9 +125,11 @@ REPRODUCE_TRAIN_CONFIGS = {
     # history. With twice the epochs, the drops at the same fractions (2026-12-24, 500 val
     # scenes, 53.8 min): minADE 0.857 -> 0.645 m (0.99x MultiPath++'s), ORP 6.8 -> 3.7%, MR1
     # 67.6 -> 56.8%, still 67-77% off the road under the attacks. On the city data twice
-    # MultiPath++'s 48 epochs would take about 100 min; it gets the 54 that fit the hour
-    # (drops after 40 and 47, about the same fractions).
-    "mpp_do": dataclasses.replace(_MPP_REPRODUCE, epochs=54, lr_boundaries=(40, 47)),
+    # MultiPath++'s 48 epochs would take about 100 min. 54 (drops after 40 and 47, about the
+    # same fractions) took 61.1 min alone, a minute over the hour (2026-12-25, 500 val
+    # scenes): minADE 0.426 m, 0.96x MultiPath++'s 0.445, its val curve below MultiPath++'s
+    # after each drop. So it gets 50, the drops at about the same fractions again.
+    "mpp_do": dataclasses.replace(_MPP_REPRODUCE, epochs=50, lr_boundaries=(37, 44)),
 }
 # Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 18
 # epochs in 53.7 min with the flat batch, the end-of-run report included, a test suite
@@ -143,15 +145,18 @@ REPRODUCE_TRAIN_CONFIGS = {
 # the last 23) and MultiPath++-DO (2026-12-24: its 64 epochs in 53.8 min, benchmark runs
 # sharing the machine for 20) and LaneGCN-DO (2026-12-24: its 18 epochs in 32.1 min, a test
 # suite sharing the machine for 17) and LaneGCN-NH (2026-12-24: its 18 epochs in 42.8 min,
-# benchmark runs and tests sharing the machine for about 25). LaneGCN-SD's, both DO rows'
-# and LaneGCN-NH's were measured on a machine
-# of the same kind whose train steps ran 1.3-2.7x those of the machine the others were
-# measured on (`benchmarks/train_speed.py`; README); the others
-# estimated from the small budget's minutes, in proportion to the epochs and scaled by the
-# 60 / 47 that LaneGCN's measurement of 2026-12-22 came out above its own such estimate.
+# benchmark runs and tests sharing the machine for about 25). On the city data (2026-12-25)
+# MultiPath++-DO's 54 epochs took 61.1 min alone (33,750 steps): its 50, and MultiPath++'s 48
+# (the same model, batch and step; its run took 61 min, stopped and resumed once, evaluations
+# sharing the machine for most of its first 40 epochs), at that step rate. LaneGCN-SD's,
+# both DO rows' and LaneGCN-NH's of 2026-12-24 were measured on a machine of the same kind whose
+# train steps ran 1.3-2.7x those of the machine the others were measured on
+# (`benchmarks/train_speed.py`; README); the others estimated from the small budget's minutes, in
+# proportion to the epochs and scaled by the 60 / 47 that LaneGCN's measurement of 2026-12-22 came
+# out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
     "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "lanegcn_do": 32, "lanegcn_nh": 43,
-    "mpp": 53, "mpp_sd": 59, "mpp_do": 54,
+    "mpp": round(61.1 * 48 / 54), "mpp_sd": 59, "mpp_do": round(61.1 * 50 / 54),
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(

@@ -120,11 +120,12 @@ def test_the_reproduce_budget_trains_the_small_models_longer_in_runs_of_its_own(
         assert sd.epochs <= cartesian.epochs == zoo.train_config(family, "reproduce").epochs
         assert sd.lr_boundaries[0] < sd.epochs
         assert zoo.train_config(f"{family}_sd") == zoo.train_config(family)
-    # MultiPath++-DO sees the TV's history in half its samples: twice MultiPath++'s epochs
-    # give it the same number of samples with the history, its drops at the same fractions.
+    # MultiPath++-DO sees the TV's history in half its samples: more epochs than MultiPath++
+    # (as many as fit the hour), its drops at about the same fractions of the run.
     do, cartesian = zoo.train_config("mpp_do", "reproduce"), zoo.train_config("mpp", "reproduce")
-    assert do.epochs == 2 * cartesian.epochs
-    assert tuple(2 * b for b in cartesian.lr_boundaries) == do.lr_boundaries
+    assert do.epochs > cartesian.epochs
+    fractions = [[b / c.epochs for b in c.lr_boundaries] for c in (do, cartesian)]
+    assert fractions[0] == pytest.approx(fractions[1], abs=0.02), fractions
     assert do.lr_factors == cartesian.lr_factors
     assert zoo.train_config("lanegcn_do", "reproduce") == zoo.train_config("lanegcn", "reproduce")
     assert zoo.train_config("mpp_do") == zoo.train_config("mpp")
