@@ -148,7 +148,8 @@ REPRODUCE_TRAIN_CONFIGS = {
 # benchmark runs and tests sharing the machine for about 25). On the city data (2026-12-25)
 # MultiPath++-DO's 54 epochs took 61.1 min alone (33,750 steps): its 50, and MultiPath++'s 48
 # (the same model, batch and step; its run took 61 min, stopped and resumed once, evaluations
-# sharing the machine for most of its first 40 epochs), at that step rate. LaneGCN-SD's,
+# sharing the machine for most of its first 40 epochs), at that step rate; MultiPath++-NH's 48
+# took 51.7, evaluations sharing the machine for its first 6. LaneGCN-SD's,
 # both DO rows' and LaneGCN-NH's of 2026-12-24 were measured on a machine of the same kind whose
 # train steps ran 1.3-2.7x those of the machine the others were measured on
 # (`benchmarks/train_speed.py`; README); the others estimated from the small budget's minutes, in
@@ -156,7 +157,7 @@ REPRODUCE_TRAIN_CONFIGS = {
 # out above its own such estimate.
 MEASURED_REPRODUCE_MINUTES = {
     "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "lanegcn_do": 32, "lanegcn_nh": 43,
-    "mpp": round(61.1 * 48 / 54), "mpp_sd": 59, "mpp_do": round(61.1 * 50 / 54),
+    "mpp": round(61.1 * 48 / 54), "mpp_sd": 59, "mpp_do": round(61.1 * 50 / 54), "mpp_nh": 52,
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
