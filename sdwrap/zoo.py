@@ -155,9 +155,13 @@ REPRODUCE_TRAIN_CONFIGS = {
 # (`benchmarks/train_speed.py`; README); the others estimated from the small budget's minutes, in
 # proportion to the epochs and scaled by the 60 / 47 that LaneGCN's measurement of 2026-12-22 came
 # out above its own such estimate.
+_MPP_MINUTES_PER_EPOCH_CITY = 61.1 / 54  # MultiPath++-DO's 54 epochs alone, 2026-12-25
 MEASURED_REPRODUCE_MINUTES = {
     "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "lanegcn_do": 32, "lanegcn_nh": 43,
-    "mpp": round(61.1 * 48 / 54), "mpp_sd": 59, "mpp_do": round(61.1 * 50 / 54), "mpp_nh": 52,
+    "mpp_sd": 59, "mpp_nh": 52,
+} | {
+    name: round(_MPP_MINUTES_PER_EPOCH_CITY * REPRODUCE_TRAIN_CONFIGS[name].epochs)
+    for name in ("mpp", "mpp_do")
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
