@@ -2,7 +2,7 @@
 
     python benchmarks/modes.py [--models=mpp,mpp_sd,...] [--max_scenes=500] [--skip_scenes=0]
         [--data=sumo:]
-        [--config=small|reproduce]
+        [--config=reproduce|small]
 
 For every row, on `--max_scenes` scenes of the split (see the flag), two views:
   model   the predictor's own K modes in its training frame (the TV frame for a Cartesian row,
@@ -82,8 +82,9 @@ flags.DEFINE_integer("sample_seed", 0, "seed of the --max_scenes sample of a dat
 flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
 flags.DEFINE_enum(
-    "config", "small", [c for c in zoo.CONFIGS if c != "paper"],
-    "the learned rows' budget: small (<runs>/<name>) or reproduce (<runs>/reproduce/<name>)",
+    "config", "reproduce", [c for c in zoo.CONFIGS if c != "paper"],
+    "the learned rows' budget, as in scene_attack.py: reproduce (the default, "
+    "<runs>/reproduce/<name>) or small (<runs>/<name>)",
 )  # fmt: skip
 flags.DEFINE_enum(
     "ranking", zoo.DEFAULT_RANKING, list(zoo.RANKINGS),

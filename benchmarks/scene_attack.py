@@ -1,13 +1,15 @@
 """The paper's tables on original and scene-attack-perturbed scenes.
 
     python benchmarks/scene_attack.py [--models=ca,ca_sd,lanegcn,...] [--table=main|ablation|all]
-        [--data=sumo:] [--split=val] [--max_scenes=N] [--config=small|reproduce] [--quick]
+        [--data=sumo:] [--split=val] [--max_scenes=N] [--config=reproduce|small] [--quick]
         [--output_dir=DIR]
 
 The default rows are all of the paper's: CA, CA-SD and LaneGCN / MultiPath++ with their SD, DO
-and NH variants. A learned row comes from the newest checkpoint in `<runs>/<name>`; one with no
-checkpoint is trained with its default budget on the embedded SUMO train split
-(`--train_missing`; each takes up to about half an hour on 2 cores), or skipped with `--quick`.
+and NH variants. A learned row comes from the newest checkpoint in `<runs>/reproduce/<name>`;
+one with no checkpoint is trained with its default budget, `--config=reproduce`, on the
+embedded SUMO train split (`--train_missing`; each takes up to about an hour on 2 cores), or
+skipped with `--quick`.
+`--config=small` takes the main job's budget (`<runs>/<name>`, up to about half an hour a row).
 The plan (which rows train, about how long) is printed first; the rows that are ready are
 evaluated first and each trained row as soon as it is trained, the tables and files rewritten
 each time.
@@ -73,9 +75,9 @@ flags.DEFINE_integer("batch_size", 16, "scenes per jitted batch (x 18 powers per
 flags.DEFINE_integer("workers", 2, "processes for the centreline search on perturbed maps")
 flags.DEFINE_string("runs", str(zoo.DEFAULT_RUNS), "where trained runs live")
 flags.DEFINE_enum(
-    "config", "small", [c for c in zoo.CONFIGS if c != "paper"],
-    "the learned rows' budget: small (the default, <= 30 min a row on 2 CPU cores; <runs>/<name>) "
-    "or reproduce (up to an hour a row; <runs>/reproduce/<name>)",
+    "config", "reproduce", [c for c in zoo.CONFIGS if c != "paper"],
+    "the learned rows' budget: reproduce (the default, up to an hour a row on 2 CPU cores; "
+    "<runs>/reproduce/<name>) or small (the main job's, <= 30 min a row; <runs>/<name>)",
 )  # fmt: skip
 flags.DEFINE_enum(
     "ranking", zoo.DEFAULT_RANKING, list(zoo.RANKINGS),

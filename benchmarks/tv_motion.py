@@ -1,6 +1,6 @@
 """How the TVs of each source move, on the records the benchmark and training read.
 
-    python benchmarks/tv_motion.py [--data=sumo:,sumo:city,av2_sensor:DIR,commonroad:DIR]
+    python benchmarks/tv_motion.py [--data=sumo:free_flow,sumo:city,av2_sensor:DIR,commonroad:DIR]
         [--split=val] [--max_scenes=500]
 
 Per source, over its first `--max_scenes` records of `--split` (a real sample without split
@@ -32,7 +32,7 @@ FLAGS = flags.FLAGS
 flags.DEFINE_list(
     "data",
     [
-        "sumo:",
+        "sumo:free_flow",
         "sumo:city",
         f"av2_sensor:{_SHARED / 'av2/sensor_logs'}",
         f"commonroad:{_SHARED / 'commonroad_ngsim'}",

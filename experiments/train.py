@@ -50,7 +50,8 @@ flags.DEFINE_string(
     "data",
     "sumo:",
     "data source, SOURCE:PATH: sumo: (the embedded default, simulated into cached shards on "
-    "first use: its preset sumo:free_flow; sumo:city, at city speeds with standing TVs), "
+    "first use: its preset sumo:city, at city speeds with standing TVs; sumo:free_flow, sparse "
+    "traffic at the limit, the default before 2026-12-25), "
     "av2:DIR (e.g. "
     f"av2:{_SHARED_AV2}), commonroad:DIR, ...; the "
     "sources: " + sources.describe_sources(),

@@ -726,8 +726,9 @@ def test_sumo_scenes_fit_the_budgets_and_run(model, batched):
 
     if not (shard_directory("sumo:", "val") / MANIFEST_NAME).exists():
         pytest.skip("the SUMO val shards are not cached (python experiments/train.py makes them)")
-    # Val scenes 0 and 100 of the default config, simulated again (their networks alone).
-    first = sumo.SumoConfig(num_train=0, num_val=101, num_test=0)
+    # Val scenes 0 and 100 of the default preset, simulated again (their networks alone).
+    default = sumo.PRESETS[sumo.DEFAULT_PRESET]
+    first = dataclasses.replace(default, num_train=0, num_val=101, num_test=0)
     scenarios = list(itertools.islice(sumo.iter_split("val", first), 0, 101, 100))
     small = lg.lanegcn_model("small")  # the nearest 64 pieces of a default SceneConfig scene
     for scenario in scenarios:

@@ -333,12 +333,13 @@ def test_a_preset_is_named_by_the_data_path_and_keys_its_own_cache(tmp_path, mon
     assert sources.path_options("av2", "city") == {}
     assert sumo._config_and_split({"split": "val", "preset": "city"}) == (sumo.CITY, "val")
     city = shard_directory("sumo:city", "val")
-    assert city != shard_directory("sumo:", "val")
+    assert city != shard_directory("sumo:free_flow", "val")
     # No path is the default preset, named: one dataset, one cache, one name in run.json.
-    assert sumo._config_and_split({"split": "val"}) == (sumo.SumoConfig(), "val")
-    assert sumo.PRESETS[sumo.DEFAULT_PRESET] == sumo.SumoConfig()
-    assert canonical_data("sumo:") == f"sumo:{sumo.DEFAULT_PRESET}" == "sumo:free_flow"
-    assert shard_directory("sumo:", "val") == shard_directory("sumo:free_flow", "val")
+    assert sumo._config_and_split({"split": "val"}) == (sumo.CITY, "val")
+    assert sumo.PRESETS[sumo.DEFAULT_PRESET] == sumo.CITY
+    assert sumo._config_and_split({"split": "val", "preset": "free_flow"})[0] == sumo.SumoConfig()
+    assert canonical_data("sumo:") == f"sumo:{sumo.DEFAULT_PRESET}" == "sumo:city"
+    assert shard_directory("sumo:", "val") == city
     assert canonical_data("av2:some/dir") == "av2:some/dir"
     monkeypatch.chdir(tmp_path)
     assert shard_directory("sumo:city", "val") == city

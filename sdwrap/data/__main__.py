@@ -9,7 +9,7 @@
 The SUMO dataset needs no --path: `python -m sdwrap.data --source=sumo --option=split=val
 --output=OUT` simulates the networks of its val split in the workers and writes its
 `SumoConfig.size('val')` scenes (--option=num_val=200 and any other `SumoConfig` field change
-the config; --path=city starts from the city preset instead of the default, free_flow:
+the config; --path=free_flow starts from the free-flow preset instead of the default, city:
 `sdwrap.data.sumo.PRESETS`).
 The scene and centreline settings are the defaults of `SceneConfig` and `CentrelineConfig`;
 change them in code (`sdwrap.data.shards.preprocess`). Shards, manifest and summary format:

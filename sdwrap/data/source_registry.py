@@ -240,7 +240,7 @@ SOURCES: dict[str, Source] = {
         Source(
             "sumo",
             "SUMO-simulated default dataset (simulated on first use; no path, or a preset: "
-            "free_flow, the default, or city)",
+            "city, the default, or free_flow)",
             _sumo("network_units"),
             _lazy_load("sumo"),
             unit_hint="a simulated network, <split>/<index>; is the split empty?",

@@ -256,9 +256,11 @@ lights), and up to 16% of the TVs stand (the Argoverse 2 windows' share by
 
 PRESETS = {"free_flow": SumoConfig(), "city": CITY}
 """The named SUMO configs: the path of `--data=sumo:<preset>`. "free_flow" is `SumoConfig()`:
-sparse traffic at the speed limit."""
-DEFAULT_PRESET = "free_flow"
-"""The preset of `--data=sumo:` (no path): the embedded default dataset."""
+sparse traffic at the speed limit (the default dataset up to 2026-12-25)."""
+DEFAULT_PRESET = "city"
+"""The preset of `--data=sumo:` (no path): the embedded default dataset. City speeds since
+2026-12-25: on free-flow scenes the Cartesian baselines could not be both accurate and on the
+road (issue 15; the README's "SUMO at city speeds")."""
 
 
 @functools.cache
@@ -379,11 +381,13 @@ def load_network(unit: str, **options) -> ReadResult:
     return simulate_network(config, split, int(index))
 
 
-def iter_split(split: str, config: SumoConfig = SumoConfig()) -> Iterator[Scenario]:
-    """Stream the `config.size(split)` scenarios of a split, simulated in this process (no
+def iter_split(split: str, config: SumoConfig | None = None) -> Iterator[Scenario]:
+    """Stream the `config.size(split)` scenarios of a split (`config`: the default preset's
+    if None), simulated in this process (no
     shards: world-frame `Scenario`s with their networks' whole maps). The stream's `skips`
     counts the failed networks and unusable candidates. For training and evaluation use the
     cached shards (`sdwrap.training.data.prepared_shards('sumo:', split)`)."""
     from sdwrap.data import sources
 
+    config = PRESETS[DEFAULT_PRESET] if config is None else config
     return sources.iter_scenarios("sumo", "", split=split, **dataclasses.asdict(config))

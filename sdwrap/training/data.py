@@ -48,7 +48,7 @@ def cache_root() -> Path:
 
 def parse_data(data: str) -> tuple[str, str]:
     """'SOURCE:PATH' -> (source, path), an empty PATH replaced by the source's default
-    (`Source.default_path`: 'sumo:' is 'sumo:free_flow'); a ValueError naming the known
+    (`Source.default_path`: 'sumo:' is 'sumo:city'); a ValueError naming the known
     sources otherwise."""
     source, _, path = data.partition(":")
     if source not in sources.source_names():
