@@ -55,11 +55,13 @@ TRAIN_CONFIGS = {
     ),
 }  # fmt: skip
 # Wall minutes of each default budget, measured on 2 CPU cores with nothing else running
-# (generator version 4, 2026-12-20/21; LaneGCN-SD 2026-12-23, since it supervises only the
-# actors along C*): the estimate a benchmark prints before it trains. The DO and NH rows train
-# like their Cartesian row.
+# (generator version 4 on the free-flow data, 2026-12-20/21; LaneGCN-SD 2026-12-23, since it
+# supervises only the actors along C*; MultiPath++-SD, the main job, on the city data in a
+# fresh clone on 2026-12-25: 16.0 min of training and validation, 25 on the free-flow data):
+# the estimate a benchmark prints before it trains. The DO and NH rows train like their
+# Cartesian row.
 TRAIN_MINUTES_2_CORES = {
-    "lane_scorer": 4, "lanegcn": 14, "lanegcn_sd": 22, "mpp": 21, "mpp_sd": 25,
+    "lane_scorer": 4, "lanegcn": 14, "lanegcn_sd": 22, "mpp": 21, "mpp_sd": 16,
 }  # fmt: skip
 
 
@@ -128,40 +130,35 @@ REPRODUCE_TRAIN_CONFIGS = {
     # MultiPath++'s 48 epochs would take about 100 min. 54 (drops after 40 and 47, about the
     # same fractions) took 61.1 min alone, a minute over the hour (2026-12-25, 500 val
     # scenes): minADE 0.426 m, 0.96x MultiPath++'s 0.445, its val curve below MultiPath++'s
-    # after each drop. So it gets 50, the drops at about the same fractions again.
+    # after each drop. So it gets 50, the drops at about the same fractions again: 56.8 min,
+    # minADE 0.440 m (0.99x MultiPath++'s), ORP 1.6%, 52-61% under the attacks.
     "mpp_do": dataclasses.replace(_MPP_REPRODUCE, epochs=50, lr_boundaries=(37, 44)),
 }
-# Wall minutes of the reproduce budget on 2 CPU cores. Measured: LaneGCN (2026-12-24: its 18
-# epochs in 53.7 min with the flat batch, the end-of-run report included, a test suite
-# sharing the machine for its first three; 13 scene by scene took 46.4 with huge pages and
-# 10 took 66.5 without them) and LaneGCN-SD (2026-12-24: its 18 epochs on the flat batch
-# in 46.3 min, stopped and resumed once after its 7th, on a machine of the same kind on which
-# the first epoch took 5.5 min and the others about 2.5 with their validation; 8 scene by
-# scene took 58.9 on 2026-12-22) and MultiPath++
-# (2026-12-22: its 32 epochs in 49.5 min, with the winner-takes-all loss, and in 53 with the
-# second lr drop and the machine otherwise idle but for short evaluations; 24 with the mixture
-# NLL took 56.6 with a niced test suite sharing the machine, 24 with winner-takes-all 36.6) and
-# MultiPath++-SD (2026-12-22: its 20 epochs in 59.4 min, a test suite sharing the machine for
-# the last 23) and MultiPath++-DO (2026-12-24: its 64 epochs in 53.8 min, benchmark runs
-# sharing the machine for 20) and LaneGCN-DO (2026-12-24: its 18 epochs in 32.1 min, a test
-# suite sharing the machine for 17) and LaneGCN-NH (2026-12-24: its 18 epochs in 42.8 min,
-# benchmark runs and tests sharing the machine for about 25). On the city data (2026-12-25)
-# MultiPath++-DO's 54 epochs took 61.1 min alone (33,750 steps): its 50, and MultiPath++'s 48
-# (the same model, batch and step; its run took 61 min, stopped and resumed once, evaluations
-# sharing the machine for most of its first 40 epochs), at that step rate; MultiPath++-NH's 48
-# took 51.7, evaluations sharing the machine for its first 6. LaneGCN-SD's,
-# both DO rows' and LaneGCN-NH's of 2026-12-24 were measured on a machine of the same kind whose
-# train steps ran 1.3-2.7x those of the machine the others were measured on
-# (`benchmarks/train_speed.py`; README); the others estimated from the small budget's minutes, in
-# proportion to the epochs and scaled by the 60 / 47 that LaneGCN's measurement of 2026-12-22 came
-# out above its own such estimate.
+# Wall minutes of the reproduce budget on 2 CPU cores, on the city data (the default since
+# 2026-12-25; README, "The contrast on the embedded data"):
+# - MultiPath++-DO: its 50 epochs took 56.8 min alone (47.9 for the first 43, 8.9 for the rest
+#   after a resume); its 54 had taken 61.1 (33,750 steps), over the hour.
+# - MultiPath++: its 48 at those 54 epochs' step rate (the same model, batch and step). Its own
+#   run took 61 min, stopped and resumed once, evaluations sharing the machine for most of its
+#   first 40 epochs.
+# - MultiPath++-NH: 48 in 51.7, evaluations sharing the machine for its first 6 minutes.
+# - MultiPath++-SD: 20 in 23.6, evaluations sharing the machine for 7.
+# - LaneGCN: a probe's first epoch, 3.4 min (compile and every scene's graph), and 17 at 2.63,
+#   the mean of the last 12 of its run, alone (the probe's second epoch: 2.22). LaneGCN-DO
+#   trains the same network with the same step and epochs: the same minutes (its own run shared
+#   the machine with LaneGCN-SD's throughout, 67 min).
+# - LaneGCN-SD: a probe's first two epochs, 5.3 and 3.6 min, and 16 at 2.8, the mean of the last
+#   8 of its first city run alone (2.56-2.95) and a resumed probe's second epoch (2.56).
+# - LaneGCN-NH: 18 epochs in 44 min (19 + 25, evaluations and probes sharing the machine).
+# - The lane scorer: 4 min (generator version 4, 2026-12-20); on the city data its run took 13,
+#   most of it building the train shards that every row shares.
 _MPP_MINUTES_PER_EPOCH_CITY = 61.1 / 54  # MultiPath++-DO's 54 epochs alone, 2026-12-25
+_LANEGCN_MINUTES_CITY = 3.4 + 17 * 2.63
 MEASURED_REPRODUCE_MINUTES = {
-    "lane_scorer": 4, "lanegcn": 54, "lanegcn_sd": 47, "lanegcn_do": 32, "lanegcn_nh": 43,
-    "mpp_sd": 59, "mpp_nh": 52,
-} | {
-    name: round(_MPP_MINUTES_PER_EPOCH_CITY * REPRODUCE_TRAIN_CONFIGS[name].epochs)
-    for name in ("mpp", "mpp_do")
+    "lane_scorer": 4, "lanegcn_sd": 54, "lanegcn_nh": 44,
+    "mpp_sd": 24, "mpp_nh": 52, "mpp_do": 57,
+    "lanegcn": round(_LANEGCN_MINUTES_CITY), "lanegcn_do": round(_LANEGCN_MINUTES_CITY),
+    "mpp": round(_MPP_MINUTES_PER_EPOCH_CITY * REPRODUCE_TRAIN_CONFIGS["mpp"].epochs),
 }  # fmt: skip
 REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
     name: round(
