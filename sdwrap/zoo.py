@@ -74,11 +74,6 @@ def estimated_train_minutes(name: str, config: str = "small") -> int:
     return table[family + ("_sd" if frame == "sd" else "")]
 
 
-def _family(name: str) -> str:
-    """'lanegcn_sd' -> 'lanegcn'; the lane scorer is its own."""
-    return name.split("_")[0] if name != "lane_scorer" else name
-
-
 _MPP_REPRODUCE = dataclasses.replace(
     TRAIN_CONFIGS["mpp"], epochs=48, lr_boundaries=(36, 42), lr_factors=(0.3, 0.03)
 )
@@ -160,17 +155,7 @@ MEASURED_REPRODUCE_MINUTES = {
     "lanegcn": round(_LANEGCN_MINUTES_CITY), "lanegcn_do": round(_LANEGCN_MINUTES_CITY),
     "mpp": round(_MPP_MINUTES_PER_EPOCH_CITY * REPRODUCE_TRAIN_CONFIGS["mpp"].epochs),
 }  # fmt: skip
-REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES | {
-    name: round(
-        minutes
-        * REPRODUCE_TRAIN_CONFIGS.get(name, REPRODUCE_TRAIN_CONFIGS[_family(name)]).epochs
-        / TRAIN_CONFIGS[_family(name)].epochs
-        * 60
-        / 47
-    )
-    for name, minutes in TRAIN_MINUTES_2_CORES.items()
-    if name not in MEASURED_REPRODUCE_MINUTES
-}
+REPRODUCE_MINUTES_2_CORES = MEASURED_REPRODUCE_MINUTES  # every row measured on the city data
 
 # The paper: LaneGCN 36 epochs, batch 32, lr 1e-3 then 1e-4 from epoch 32; MultiPath++ 100
 # epochs, batch 128, lr 1e-4 halved every 20 epochs.

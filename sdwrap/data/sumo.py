@@ -382,12 +382,11 @@ def load_network(unit: str, **options) -> ReadResult:
 
 
 def iter_split(split: str, config: SumoConfig | None = None) -> Iterator[Scenario]:
-    """Stream the `config.size(split)` scenarios of a split (`config`: the default preset's
-    if None), simulated in this process (no
-    shards: world-frame `Scenario`s with their networks' whole maps). The stream's `skips`
-    counts the failed networks and unusable candidates. For training and evaluation use the
-    cached shards (`sdwrap.training.data.prepared_shards('sumo:', split)`)."""
+    """Stream the `config.size(split)` scenarios of a split (None: the default preset's),
+    simulated in this process (no shards: world-frame `Scenario`s with their networks' whole
+    maps). The stream's `skips` counts the failed networks and unusable candidates. For
+    training and evaluation use the cached shards (`sdwrap.training.data.prepared_shards`)."""
     from sdwrap.data import sources
 
-    config = PRESETS[DEFAULT_PRESET] if config is None else config
-    return sources.iter_scenarios("sumo", "", split=split, **dataclasses.asdict(config))
+    fields = {} if config is None else dataclasses.asdict(config)  # none: the reader's preset
+    return sources.iter_scenarios("sumo", "", split=split, **fields)
