@@ -147,12 +147,14 @@ def test_paper_config_has_the_official_3701161_parameters():
     assert parameter_count(small_params) < 200_000
 
 
-def test_lane_conv_sums_every_edge_through_its_relations_weights():
+@pytest.mark.parametrize("num_extra", [40, 0])
+def test_lane_conv_sums_every_edge_through_its_relations_weights(num_extra):
     """LaneConv against its definition edge by edge (the official `index_add_` of
     W_r h[v] into u): t = W_ctr h + sum over edges (u, v, r) of W_r h[v], on a random graph
-    whose receivers have several senders per relation (the extra edges)."""
+    whose receivers have several senders per relation (the extra edges), and on one without
+    extra edges."""
     rng = np.random.default_rng(0)
-    num_nodes, n, relations, num_extra = 30, 8, ("pre0", "suc0", "left", "right"), 40
+    num_nodes, n, relations = 30, 8, ("pre0", "suc0", "left", "right")
     conv = lg.LaneConv(n, relations, nnx.Rngs(0))
     h = rng.normal(size=(num_nodes, n)).astype(np.float32)
     senders = rng.integers(0, num_nodes, (num_nodes, len(relations))).astype(np.int32)

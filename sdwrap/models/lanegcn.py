@@ -386,9 +386,12 @@ class LaneConv(nnx.Module):
 
     t = W_ctr h + sum over relations r of Scatter_u(W_r h[v]);
     h' = ReLU(GN(W_ctr2 ReLU(GN(t))) + h).
-    W_r is linear, so the senders of each (receiver, relation) are summed first (the dense first
-    senders by a gather, the extra edges by a segment sum) and the R transforms are then one
-    (N, R n) x (R n, n) product: the same sums with no per-edge matrix product.
+    W_r is linear, so the senders of each (receiver, relation) are summed first and multiplied
+    once: the dense first senders by a gather, the extra edges by one segment sum into the
+    (receiver, relation) slots they reach (`_extra_sums`). The relations are then summed one at
+    a time (a scan over r of an (N, n) x (n, n) product): an (N, R, n) operand for all of them
+    at once was the largest temporary of inference, 280 MiB of the paper config's 500 at
+    batch 32.
     """
 
     def __init__(self, n: int, relations: tuple[str, ...], rngs: nnx.Rngs):
@@ -401,18 +404,43 @@ class LaneConv(nnx.Module):
 
     def __call__(self, h, graph: LaneGraph):
         num_nodes, n = h.shape
-        num_rel = len(self.relations)
-        # Empty slots read an appended zero row: cheaper than masking the (N, R, n) gather.
+        # Empty slots read an appended zero row: cheaper than masking the gathers.
         h0 = jnp.concatenate([h, jnp.zeros((1, n), h.dtype)], axis=0)
-        first = h0[jnp.where(graph.mask, graph.senders, num_nodes)]  # (N, R, n)
-        extra = h0[jnp.where(graph.extra_mask, graph.extra_senders, num_nodes)]
-        slot = graph.extra_receivers * num_rel + graph.extra_relations
-        summed = first.reshape(num_nodes * num_rel, n) + jax.ops.segment_sum(
-            extra, slot, num_segments=num_nodes * num_rel
-        )
-        w_rel = jnp.concatenate([_kernel(getattr(self, r)) for r in self.relations], axis=0)
-        t = self.ctr(h) + summed.reshape(num_nodes, num_rel * n) @ w_rel
+        first = jnp.where(graph.mask, graph.senders, num_nodes)  # (N, R)
+        sums, slot_sum = _extra_sums(h0, graph, len(self.relations))
+        w_rel = jnp.stack([_kernel(getattr(self, r)) for r in self.relations])  # (R, n, n)
+
+        def add_relation(t, xs):
+            senders, extra, w = xs
+            return t + (h0[senders] + sums[extra]) @ w, None
+
+        t, _ = jax.lax.scan(add_relation, self.ctr(h), (first.T, slot_sum.T, w_rel))
         return jax.nn.relu(self.ctr2(jax.nn.relu(self.norm(t))) + h)
+
+
+def _extra_sums(h0, graph: LaneGraph, num_rel: int) -> tuple[jax.Array, jax.Array]:
+    """The extra edges' sender features summed per (receiver, relation) slot they reach:
+    sums (X + 1, n), one row per distinct slot and a zero row last, and slot_sum (N, R) int32,
+    the row of each slot (the zero row where no extra edge reaches it). Distinct slots are
+    numbered by a sort of the X edges, so nothing of size N x R x n is formed."""
+    num_nodes = h0.shape[0] - 1
+    num_extra = graph.extra_mask.shape[0]
+    if num_extra == 0:
+        return jnp.zeros((1, h0.shape[1]), h0.dtype), jnp.zeros((num_nodes, num_rel), jnp.int32)
+    senders = jnp.where(graph.extra_mask, graph.extra_senders, num_nodes)
+    slot = graph.extra_receivers * num_rel + graph.extra_relations  # masked: zeros, harmless
+    order = jnp.argsort(slot)
+    sorted_slot = slot[order]
+    starts = jnp.concatenate([jnp.ones(1, bool), sorted_slot[1:] != sorted_slot[:-1]])
+    row = jnp.cumsum(starts, dtype=jnp.int32) - 1  # (X,) in sorted order
+    sums = jax.ops.segment_sum(
+        h0[senders[order]], row, num_segments=num_extra + 1, indices_are_sorted=True
+    )
+    slot_sum = jnp.full(num_nodes * num_rel, num_extra, jnp.int32)
+    slot_sum = slot_sum.at[jnp.where(starts, sorted_slot, num_nodes * num_rel)].set(
+        row, mode="drop"
+    )
+    return sums, slot_sum.reshape(num_nodes, num_rel)
 
 
 @struct.dataclass
