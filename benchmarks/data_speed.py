@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from absl import app, flags
 
-from sdwrap import console, huge_pages
+from sdwrap import console, huge_pages, xla_cpu
 from sdwrap.centrelines import find_centrelines
 from sdwrap.data import shards, sources
 from sdwrap.scene import build_scene
@@ -133,5 +133,6 @@ def _preprocess_seconds(root: Path, out: Path, workers: int, max_scenarios: int 
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     app.run(main)

@@ -38,7 +38,7 @@ import numpy as np
 import shapely
 from absl import app, flags
 
-from sdwrap import console, huge_pages, metrics
+from sdwrap import console, huge_pages, metrics, xla_cpu
 from sdwrap.baselines import constant_acceleration_sd
 from sdwrap.centrelines import find_centrelines
 from sdwrap.data import shards, sources, sumo, sumo_map, sumo_network_spec, sumo_networks
@@ -504,5 +504,6 @@ def _same_map(map_json: Path, scenario) -> bool:
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     app.run(main)

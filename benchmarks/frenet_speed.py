@@ -27,7 +27,7 @@ import shapely
 from absl import app, flags
 
 import sdwrap
-from sdwrap import console, frenet, huge_pages
+from sdwrap import console, frenet, huge_pages, xla_cpu
 
 FLAGS = flags.FLAGS
 flags.DEFINE_integer("scenes", 64, "scenes B")
@@ -259,5 +259,6 @@ def main(_):
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     app.run(main)

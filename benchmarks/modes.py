@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from sdwrap import benchmark, compile_cache, console, huge_pages, zoo
+from sdwrap import benchmark, compile_cache, console, huge_pages, xla_cpu, zoo
 from sdwrap.centrelines import training_centreline
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
@@ -334,6 +334,7 @@ def main(argv):
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     compile_cache.enable()
     app.run(main)

@@ -40,7 +40,17 @@ from pathlib import Path
 import jax
 from absl import app, flags
 
-from sdwrap import attack, benchmark, breakdown, compile_cache, console, huge_pages, report, zoo
+from sdwrap import (
+    attack,
+    benchmark,
+    breakdown,
+    compile_cache,
+    console,
+    huge_pages,
+    report,
+    xla_cpu,
+    zoo,
+)
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.training.data import canonical_data, evaluation_shards, prepared_shards
@@ -246,6 +256,7 @@ def main(argv):
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     compile_cache.enable()
     app.run(main)

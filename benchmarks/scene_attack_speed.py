@@ -33,7 +33,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from sdwrap import huge_pages
+from sdwrap import huge_pages, xla_cpu
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("baseline", "HEAD~1", "the commit to compare against (any git revision)")
@@ -166,4 +166,5 @@ def main(argv):
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     app.run(main)

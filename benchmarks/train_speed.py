@@ -1,7 +1,7 @@
 """Training and inference throughput of the learned models on this machine, and the loop's own.
 
     python benchmarks/train_speed.py [--models=lanegcn,mpp] [--configs=small,paper]
-        [--batches=4,32] [--steps=10] [--loop_steps=120]
+        [--batches=4,32] [--steps=10] [--loop_steps=120] [--schedulers=memory,concurrency]
 
 For every model, config and batch size B, each measurement in a fresh process (so that its peak
 memory is its own), on the first B scenes of `--data`'s `--split` (the embedded SUMO val split by
@@ -20,8 +20,11 @@ main job, also moves each scene into the frame of C* inside its step):
             between logged steps of one epoch (not the checkpoint and calibration at its end), and
             each as a share of the bare train step's rate: below 100% is time the loop spends
             outside the step (input pipeline, host work, stalls).
-The scene sizes are printed: valid agents and agent slots, valid lane nodes (LaneGCN: graph
-nodes; MultiPath++: lane points) and their slots, as means over the batch.
+Each measurement runs with XLA:CPU's memory-minimising scheduler, as the entry points do
+(`sdwrap.xla_cpu`); `--schedulers=memory,concurrency` measures XLA's own default beside it, the
+two back to back, as its own rows. The scene sizes are printed: valid agents and agent slots,
+valid lane nodes (LaneGCN: graph nodes; MultiPath++: lane points) and their slots, as means over
+the batch.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from sdwrap import console, huge_pages, zoo
+from sdwrap import console, huge_pages, xla_cpu, zoo
 from sdwrap.data.shards import ShardReader
 from sdwrap.training import loop
 from sdwrap.training.data import epoch_batches, prepared_shards
@@ -63,6 +66,11 @@ flags.DEFINE_list(
     "paths", ["batch"],
     "batch: the model's whole-batch functions where it has them (LaneGCN: the batch as one "
     "flat graph, sdwrap.models.lanegcn_flat), else vmap; scene: vmap of the per-scene ones",
+)  # fmt: skip
+flags.DEFINE_list(
+    "schedulers", ["memory"],
+    "XLA:CPU schedulers to measure (sdwrap.xla_cpu): memory, the entry points' default, and "
+    "concurrency, XLA's own default",
 )  # fmt: skip
 flags.DEFINE_string("one", "", "internal: MODE:FAMILY:CONFIG:BATCH[:PATH], measured here")
 
@@ -234,9 +242,12 @@ def loop_rate(name: str, steps: int) -> dict:
     return out
 
 
-def _subprocess(args: list[str]) -> dict:
+def _subprocess(args: list[str], scheduler: str = "memory") -> dict:
+    if scheduler not in ("memory", "concurrency"):
+        raise ValueError(f"--schedulers: {scheduler!r}; expected memory or concurrency")
     command = [sys.executable, __file__, *args]
-    out = subprocess.run(command, capture_output=True, text=True, env=os.environ.copy())
+    env = {**os.environ, xla_cpu.ENV_SWITCH: "1" if scheduler == "memory" else "0"}
+    out = subprocess.run(command, capture_output=True, text=True, env=env)
     if out.returncode:
         raise RuntimeError(f"{' '.join(args)} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -282,10 +293,13 @@ def main(argv):
         ]
     # Rounds alternate over the configurations, so that a slow spell of the machine does not
     # fall on one configuration only; each cell is the median over the rounds.
+    # With two schedulers, a job is JOB@SCHEDULER and the two run back to back.
+    jobs = [f"{job}@{s}" for job in jobs for s in FLAGS.schedulers]
     results: dict[str, list[dict]] = {job: [] for job in jobs}
     for round_ in range(FLAGS.rounds):
         for job in jobs:
-            row = _subprocess([f"--one={job}", *common])
+            one, scheduler = job.split("@")
+            row = _subprocess([f"--one={one}", *common], scheduler)
             results[job].append(row)
             rate = row.get("samples_per_s", row.get("loop_steps_per_s"))
             print(f"round {round_ + 1}: {job}: {rate:.3f}", flush=True)
@@ -295,9 +309,9 @@ def main(argv):
         return statistics.median(values), min(values), max(values)
 
     print(
-        f"\n| mode | model | config | batch | path | samples/s (median of {FLAGS.rounds}, "
-        "min-max) | compile [s] | peak RSS [GB] | agents / slots | lane nodes / slots |\n"
-        "|---|---|---|---|---|---|---|---|---|---|"
+        f"\n| mode | model | config | batch | path | XLA scheduler | samples/s (median of "
+        f"{FLAGS.rounds}, min-max) | compile [s] | peak RSS [GB] | agents / slots | "
+        "lane nodes / slots |\n|---|---|---|---|---|---|---|---|---|---|---|"
     )
     for job in jobs:
         if job.startswith("loop:"):
@@ -306,20 +320,21 @@ def main(argv):
         rate, low, high = cell(job, "samples_per_s")
         print(
             f"| {r['mode']} | {r['model']} | {r['config']} | {r['batch']} | {r['path']} "
-            f"| {rate:.2f} "
+            f"| {job.split('@')[1]} | {rate:.2f} "
             f"({low:.2f}-{high:.2f}) | {cell(job, 'compile_s')[0]:.1f} | "
             f"{max(x['peak_rss_gb'] for x in results[job]):.2f} | {r['agents']:.1f} / "
             f"{r['agent_slots']} | {r['lane_nodes']:.0f} / {r['lane_slots']} |"
         )
     if FLAGS.loop_steps and "small" in FLAGS.configs:
         print(
-            "\n| loop | batch | bare step steps/s | loop, first epoch | loop / bare | "
-            "loop, later epochs | loop / bare |\n|---|---|---|---|---|---|---|"
+            "\n| loop | XLA scheduler | batch | bare step steps/s | loop, first epoch | "
+            "loop / bare | loop, later epochs | loop / bare |\n|---|---|---|---|---|---|---|---|"
         )
-        for name in FLAGS.models:
-            loop_job = f"loop:{name}:small:{FLAGS.loop_steps}"
+        for name, scheduler in itertools.product(FLAGS.models, FLAGS.schedulers):
+            loop_job = f"loop:{name}:small:{FLAGS.loop_steps}@{scheduler}"
             b = results[loop_job][0]["batch"]
-            bare_rate = cell(f"train:{name}:small:{b}:{FLAGS.paths[0]}", "samples_per_s")[0] / b
+            bare_job = f"train:{name}:small:{b}:{FLAGS.paths[0]}@{scheduler}"
+            bare_rate = cell(bare_job, "samples_per_s")[0] / b
             cells = []
             for key in ("loop_steps_per_s", "later_epochs_steps_per_s"):
                 if key not in results[loop_job][0]:
@@ -327,11 +342,16 @@ def main(argv):
                     continue
                 value = cell(loop_job, key)[0]
                 cells += [f"{value:.3f}", f"{100 * value / bare_rate:.0f}%"]
-            print(f"| {name} small | {b} | {bare_rate:.3f} | " + " | ".join(cells) + " |")
+            print(
+                f"| {name} small | {scheduler} | {b} | {bare_rate:.3f} | "
+                + " | ".join(cells)
+                + " |"
+            )
     print(f"\n{_load()} at the end")
 
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     app.run(main)

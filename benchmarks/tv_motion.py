@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from absl import app, flags
 
-from sdwrap import console, huge_pages
+from sdwrap import console, huge_pages, xla_cpu
 from sdwrap.data import sources
 from sdwrap.data.loader import ShardReader
 from sdwrap.data.motion import SPEED_BINS_MPS, tv_motion
@@ -81,5 +81,6 @@ def main(argv) -> None:
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     app.run(main)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from sdwrap import aggregate, console, frenet, huge_pages
+from sdwrap import aggregate, console, frenet, huge_pages, xla_cpu
 from sdwrap.data.shards import ShardReader
 from sdwrap.frenet import usable_centrelines
 from sdwrap.models.constant_acceleration import ALONG_CENTRELINE, constant_acceleration
@@ -164,5 +164,6 @@ def main(argv):
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     app.run(main)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from sdwrap import attack, compile_cache, console, huge_pages, report, zoo
+from sdwrap import attack, compile_cache, console, huge_pages, report, xla_cpu, zoo
 from sdwrap.data import sources
 from sdwrap.data.shards import ShardReader
 from sdwrap.data.splits import SplitConfig
@@ -179,6 +179,7 @@ def main(argv):
 
 if __name__ == "__main__":
     huge_pages.reexec()
+    xla_cpu.configure()
     console.quiet_libraries()
     compile_cache.enable()
     app.run(main)
