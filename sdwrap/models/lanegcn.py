@@ -404,29 +404,34 @@ class LaneConv(nnx.Module):
 
     def __call__(self, h, graph: LaneGraph):
         num_nodes, n = h.shape
-        # Empty slots read an appended zero row: cheaper than masking the gathers.
-        h0 = jnp.concatenate([h, jnp.zeros((1, n), h.dtype)], axis=0)
+        # Empty slots read row N, out of range: the gathers fill it with zeros, cheaper than
+        # masking and with no padded copy of h.
         first = jnp.where(graph.mask, graph.senders, num_nodes)  # (N, R)
-        sums, slot_sum = _extra_sums(h0, graph, len(self.relations))
+        sums, slot_sum = _extra_sums(h, graph, len(self.relations))
         w_rel = jnp.stack([_kernel(getattr(self, r)) for r in self.relations])  # (R, n, n)
 
         def add_relation(t, xs):
             senders, extra, w = xs
-            return t + (h0[senders] + sums[extra]) @ w, None
+            return t + (_rows(h, senders) + sums[extra]) @ w, None
 
         t, _ = jax.lax.scan(add_relation, self.ctr(h), (first.T, slot_sum.T, w_rel))
         return jax.nn.relu(self.ctr2(jax.nn.relu(self.norm(t))) + h)
 
 
-def _extra_sums(h0, graph: LaneGraph, num_rel: int) -> tuple[jax.Array, jax.Array]:
+def _rows(h, index):
+    """h[index] with zeros where index is out of range (an empty slot's index N)."""
+    return jnp.take(h, index, axis=0, mode="fill", fill_value=0)
+
+
+def _extra_sums(h, graph: LaneGraph, num_rel: int) -> tuple[jax.Array, jax.Array]:
     """The extra edges' sender features summed per (receiver, relation) slot they reach:
     sums (X + 1, n), one row per distinct slot and a zero row last, and slot_sum (N, R) int32,
     the row of each slot (the zero row where no extra edge reaches it). Distinct slots are
     numbered by a sort of the X edges, so nothing of size N x R x n is formed."""
-    num_nodes = h0.shape[0] - 1
+    num_nodes = h.shape[0]
     num_extra = graph.extra_mask.shape[0]
     if num_extra == 0:
-        return jnp.zeros((1, h0.shape[1]), h0.dtype), jnp.zeros((num_nodes, num_rel), jnp.int32)
+        return jnp.zeros((1, h.shape[1]), h.dtype), jnp.zeros((num_nodes, num_rel), jnp.int32)
     senders = jnp.where(graph.extra_mask, graph.extra_senders, num_nodes)
     slot = graph.extra_receivers * num_rel + graph.extra_relations  # masked: zeros, harmless
     order = jnp.argsort(slot)
@@ -434,7 +439,7 @@ def _extra_sums(h0, graph: LaneGraph, num_rel: int) -> tuple[jax.Array, jax.Arra
     starts = jnp.concatenate([jnp.ones(1, bool), sorted_slot[1:] != sorted_slot[:-1]])
     row = jnp.cumsum(starts, dtype=jnp.int32) - 1  # (X,) in sorted order
     sums = jax.ops.segment_sum(
-        h0[senders[order]], row, num_segments=num_extra + 1, indices_are_sorted=True
+        _rows(h, senders[order]), row, num_segments=num_extra + 1, indices_are_sorted=True
     )
     slot_sum = jnp.full(num_nodes * num_rel, num_extra, jnp.int32)
     slot_sum = slot_sum.at[jnp.where(starts, sorted_slot, num_nodes * num_rel)].set(
