@@ -12,7 +12,9 @@ main job, also moves each scene into the frame of C* inside its step):
             untimed ones; compile: the first call (trace and compile) in seconds;
   infer     samples/s of jit(vmap(model.apply)), measured the same way (Cartesian names only:
             wrapped inference is `benchmarks/wrapper_speed.py`'s);
-  peak RSS  the process's maximum resident memory (ru_maxrss) after the measurement;
+  peak RSS  the process's maximum resident memory (ru_maxrss) after the measurement: its
+            imports, its inputs (by default loaded from a file another process prepared,
+            `--inputs`), the parameters, compilation (`--compile_cache=warm`: loading) and calls;
   loop      with `--loop_steps` (small configs, their training batch size): steps/s of
             `training.train` itself on the same split (data order, host-side graphs, logging,
             checkpoints; no validation), from its metrics.csv: over the first epoch from step 20
@@ -33,6 +35,7 @@ import csv
 import itertools
 import json
 import os
+import pickle
 import resource
 import statistics
 import subprocess
@@ -45,7 +48,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from sdwrap import console, huge_pages, xla_cpu, zoo
+from sdwrap import compile_cache, console, huge_pages, xla_cpu, zoo
 from sdwrap.data.shards import ShardReader
 from sdwrap.training import loop
 from sdwrap.training.data import epoch_batches, prepared_shards
@@ -72,7 +75,21 @@ flags.DEFINE_list(
     "XLA:CPU schedulers to measure (sdwrap.xla_cpu): memory, the entry points' default, and "
     "concurrency, XLA's own default",
 )  # fmt: skip
+flags.DEFINE_enum(
+    "inputs", "prepared", ["prepared", "inline"],
+    "prepared: a separate process builds each measurement's batches and initial parameters and "
+    "the measured process loads them, as an inference process loads its data and checkpoint; "
+    "inline: the measured process builds them (its peak RSS includes the input pipeline's)",
+)  # fmt: skip
+flags.DEFINE_enum(
+    "compile_cache", "off", ["off", "warm"],
+    "off: every measured process compiles; warm: JAX's persistent compilation cache "
+    "(sdwrap.compile_cache, as the entry points run) is filled by an unmeasured process first, "
+    "so the measured one loads its executables (compile [s] is then the load)",
+)  # fmt: skip
 flags.DEFINE_string("one", "", "internal: MODE:FAMILY:CONFIG:BATCH[:PATH], measured here")
+flags.DEFINE_string("prepare", "", "internal: with --one, write its inputs to this file")
+flags.DEFINE_string("inputs_file", "", "internal: with --one, the inputs --prepare wrote")
 
 WARMUP = 2
 
@@ -145,23 +162,63 @@ def _inference_sizes(net):
     return sizes
 
 
-def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="batch") -> dict:
-    """One measurement in this process (see the module docstring)."""
+def build_inputs(mode: str, name: str, config: str, size: int, path="batch") -> tuple:
+    """(the `--distinct` batches a measurement cycles through, the initial parameters)."""
     reader = _reader()
     task = zoo.task(name, config)
     family, _, _ = zoo.parse_model_name(name)
     net = zoo.model(family, config)
     sizes_fn = None
-    if path == "batch":
-        sizes_fn = task.batch_sizes if mode == "train" else _inference_sizes(net)
+    if path == "batch" and mode == "train":
+        sizes_fn = task.batch_sizes
+    elif path == "batch" and net.batch_sizes is not None:  # MultiPath++ has no flat batch
+        sizes_fn = _inference_sizes(net)
     batches = _batches(task, reader, size, FLAGS.distinct, sizes_fn)
     batch = batches[0]
-    row = {"mode": mode, "model": name, "config": config, "batch": size, **_sizes(batch)}
+    one = jax.tree.map(lambda x: x[0], batch.example)
+    graph = jax.tree.map(lambda x: x[0], batch.graph)
+    if mode == "train":
+        params = task.init(jax.random.key(0), one, graph)
+    elif mode == "infer":
+        params = net.init(jax.random.key(0), one.scene, graph)
+    else:
+        raise ValueError(f"mode {mode!r}: expected train or infer")
+    return batches, params
+
+
+def save_inputs(file: str, batches: list, params) -> None:
+    """The inputs as numpy arrays in one pickle, written whole or not at all."""
+    host = jax.tree.map(np.asarray, (batches, params))
+    with tempfile.NamedTemporaryFile("wb", dir=Path(file).parent, delete=False) as f:
+        try:
+            pickle.dump(host, f, protocol=pickle.HIGHEST_PROTOCOL)
+        except BaseException:
+            os.unlink(f.name)
+            raise
+    os.replace(f.name, file)
+
+
+def load_inputs(file: str) -> tuple:
+    with open(file, "rb") as f:
+        batches, params = pickle.load(f)
+    return batches, jax.device_put(params)
+
+
+def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="batch",
+                inputs_file: str = "") -> dict:  # fmt: skip
+    """One measurement in this process (see the module docstring), on the inputs that
+    `save_inputs` wrote to `inputs_file`, or built here."""
+    if inputs_file:
+        batches, params = load_inputs(inputs_file)
+    else:
+        batches, params = build_inputs(mode, name, config, size, path)
+    task = zoo.task(name, config)
+    family, _, _ = zoo.parse_model_name(name)
+    net = zoo.model(family, config)
+    row = {"mode": mode, "model": name, "config": config, "batch": size, **_sizes(batches[0])}
     turn = itertools.count()
     if mode == "train":
         tx = loop.optimizer(zoo.train_config(family, config), 1000)
-        params = task.init(jax.random.key(0), jax.tree.map(lambda x: x[0], batch.example),
-                           jax.tree.map(lambda x: x[0], batch.graph))  # fmt: skip
         state = {"params": params, "opt_state": tx.init(params)}
         step = loop.make_train_step(task, tx)
         key = jax.random.key(1)
@@ -173,8 +230,6 @@ def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="
             return stats["loss"]
 
     elif mode == "infer":
-        params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[0], batch.example.scene),
-                          jax.tree.map(lambda x: x[0], batch.graph))  # fmt: skip
         if net.batch_apply is not None:
             apply = jax.jit(net.batch_apply, static_argnums=3)
         else:
@@ -242,11 +297,13 @@ def loop_rate(name: str, steps: int) -> dict:
     return out
 
 
-def _subprocess(args: list[str], scheduler: str = "memory") -> dict:
+def _subprocess(args: list[str], scheduler: str = "memory", cache_dir: str = "") -> dict:
     if scheduler not in ("memory", "concurrency"):
         raise ValueError(f"--schedulers: {scheduler!r}; expected memory or concurrency")
     command = [sys.executable, __file__, *args]
     env = {**os.environ, xla_cpu.ENV_SWITCH: "1" if scheduler == "memory" else "0"}
+    if cache_dir:
+        env[compile_cache.ENV_DIR] = cache_dir
     out = subprocess.run(command, capture_output=True, text=True, env=env)
     if out.returncode:
         raise RuntimeError(f"{' '.join(args)} failed:\n{out.stderr[-3000:]}")
@@ -264,11 +321,21 @@ def main(argv):
         mode, name, config, size, *path = FLAGS.one.split(":")
         if mode == "loop":
             print(json.dumps(loop_rate(name, int(size))))
+        elif FLAGS.prepare:
+            save_inputs(FLAGS.prepare, *build_inputs(mode, name, config, int(size), *path))
+            print(json.dumps({"prepared": FLAGS.prepare}))
         else:
-            print(json.dumps(measure_one(mode, name, config, int(size), FLAGS.steps, *path)))
+            if FLAGS.compile_cache == "warm" and compile_cache.enable() is None:
+                raise SystemExit(f"--compile_cache=warm, but {compile_cache.ENV_SWITCH} is off")
+            row = measure_one(mode, name, config, int(size), FLAGS.steps, *path,
+                              inputs_file=FLAGS.inputs_file)  # fmt: skip
+            print(json.dumps(row))
         return
     _reader()  # prepare the shards once, before the timed processes
-    print(f"# Training and inference throughput: {jax.default_backend()}, {_load()}")
+    print(
+        f"# Training and inference throughput: {jax.default_backend()}, {_load()}; inputs "
+        f"{FLAGS.inputs}, compilation cache {FLAGS.compile_cache}"
+    )
     common = [
         f"--data={FLAGS.data}", f"--split={FLAGS.split}", f"--steps={FLAGS.steps}",
         f"--distinct={FLAGS.distinct}",
@@ -296,10 +363,28 @@ def main(argv):
     # With two schedulers, a job is JOB@SCHEDULER and the two run back to back.
     jobs = [f"{job}@{s}" for job in jobs for s in FLAGS.schedulers]
     results: dict[str, list[dict]] = {job: [] for job in jobs}
+    scratch = tempfile.TemporaryDirectory(prefix="train_speed_")
+    extra: dict[str, list[str]] = {}
+    cache_dirs: dict[str, str] = {}
+    for i, job in enumerate(jobs):
+        one, scheduler = job.split("@")
+        extra[job] = [f"--compile_cache={FLAGS.compile_cache}"]
+        if one.startswith("loop:"):
+            continue
+        if FLAGS.inputs == "prepared":
+            file = os.path.join(scratch.name, one.replace(":", "_") + ".pkl")
+            if not os.path.exists(file):
+                _subprocess([f"--one={one}", f"--prepare={file}", *common])
+            extra[job].append(f"--inputs_file={file}")
+        if FLAGS.compile_cache == "warm":
+            cache_dirs[job] = os.path.join(scratch.name, f"jax_cache_{i}")
+            _subprocess([f"--one={one}", *common, *extra[job]], scheduler, cache_dirs[job])
     for round_ in range(FLAGS.rounds):
         for job in jobs:
             one, scheduler = job.split("@")
-            row = _subprocess([f"--one={one}", *common], scheduler)
+            row = _subprocess(
+                [f"--one={one}", *common, *extra[job]], scheduler, cache_dirs.get(job, "")
+            )
             results[job].append(row)
             rate = row.get("samples_per_s", row.get("loop_steps_per_s"))
             print(f"round {round_ + 1}: {job}: {rate:.3f}", flush=True)
@@ -347,6 +432,7 @@ def main(argv):
                 + " | ".join(cells)
                 + " |"
             )
+    scratch.cleanup()
     print(f"\n{_load()} at the end")
 
 
