@@ -5,10 +5,10 @@ starts independent operations early so that they can run side by side. On this k
 (2 cores) that buys little and costs memory: in LaneGCN's paper-config inference at batch 32
 it scheduled the zero-filled base of every LaneConv's scatter (seven of 21 MB) and the
 broadcast zeros of its ReLUs near the start, so they stayed live through the whole forward pass
-(XLA's buffer assignment: 430 MB of temporaries; 224 MB with the memory-minimising scheduler,
+(XLA's buffer assignment: 390 MiB of temporaries; 193 MiB with the memory-minimising scheduler,
 which runs them where they are used). XLA allocates a call's temporaries as one block, so the
 process's peak resident memory falls by as much. `benchmarks/train_speed.py` measures the
-effect on speed and memory (its `--xla_scheduler` rows).
+effect on speed and memory (`--schedulers=memory,concurrency`).
 
 `configure()` adds the flag to XLA_FLAGS. XLA reads that variable once, when JAX first starts
 its CPU backend, so the entry points call it before any computation (it warns when it comes too
