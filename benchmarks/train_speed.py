@@ -162,12 +162,14 @@ def _inference_sizes(net):
     return sizes
 
 
-def build_inputs(mode: str, name: str, config: str, size: int, path="batch") -> tuple:
+def _task_and_model(name: str, config: str) -> tuple:
+    family, _, _ = zoo.parse_model_name(name)
+    return zoo.task(name, config), zoo.model(family, config)
+
+
+def build_inputs(mode: str, task, net, size: int, path="batch") -> tuple:
     """(the `--distinct` batches a measurement cycles through, the initial parameters)."""
     reader = _reader()
-    task = zoo.task(name, config)
-    family, _, _ = zoo.parse_model_name(name)
-    net = zoo.model(family, config)
     sizes_fn = None
     if path == "batch" and mode == "train":
         sizes_fn = task.batch_sizes
@@ -208,13 +210,12 @@ def measure_one(mode: str, name: str, config: str, size: int, steps: int, path="
                 inputs_file: str = "") -> dict:  # fmt: skip
     """One measurement in this process (see the module docstring), on the inputs that
     `save_inputs` wrote to `inputs_file`, or built here."""
+    task, net = _task_and_model(name, config)
     if inputs_file:
         batches, params = load_inputs(inputs_file)
     else:
-        batches, params = build_inputs(mode, name, config, size, path)
-    task = zoo.task(name, config)
+        batches, params = build_inputs(mode, task, net, size, path)
     family, _, _ = zoo.parse_model_name(name)
-    net = zoo.model(family, config)
     row = {"mode": mode, "model": name, "config": config, "batch": size, **_sizes(batches[0])}
     turn = itertools.count()
     if mode == "train":
@@ -322,7 +323,8 @@ def main(argv):
         if mode == "loop":
             print(json.dumps(loop_rate(name, int(size))))
         elif FLAGS.prepare:
-            save_inputs(FLAGS.prepare, *build_inputs(mode, name, config, int(size), *path))
+            task, net = _task_and_model(name, config)
+            save_inputs(FLAGS.prepare, *build_inputs(mode, task, net, int(size), *path))
             print(json.dumps({"prepared": FLAGS.prepare}))
         else:
             if FLAGS.compile_cache == "warm" and compile_cache.enable() is None:
